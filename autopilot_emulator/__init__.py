@@ -1,0 +1,1 @@
+"""A PX4-style multicopter autopilot: controllers, mixer, commander, parameters."""

@@ -1,0 +1,141 @@
+"""One autopilot instance: commander + control cascade + mixer, scheduled like PX4.
+
+``Autopilot.step(io)`` runs once per physics step, before the airframe advances: every
+``physics_hz / position_hz`` steps the commander and position/velocity controller run on the
+latest navigation data; every ``physics_hz / attitude_hz`` steps the attitude controller; every
+step the rate controller and the mixer, and the four ESC commands are written. The defaults
+(250 / 125 / 50 Hz) keep PX4's ordering of loop rates (rate 400, attitude ~250, position ~100
+Hz on a Pixhawk) at the rates a 250 Hz physics step affords in Python; profiling showed the
+attitude step is the costliest part of the inner loop. Nothing here knows JSBSim: ``io`` is
+any object with the ``VehicleIO`` methods.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Protocol
+
+from autopilot_emulator.commander import Commander, ControlSetpoint, VehicleEstimate
+from autopilot_emulator.control import (
+    AttitudeController,
+    PositionController,
+    RateController,
+    thrust_to_attitude,
+)
+from autopilot_emulator.mixer import QuadXMixer
+from autopilot_emulator.params import Parameters
+from sim_bridge.frames import GeoOrigin, Quat, Vec3, quat_from_euler, wrap_pi
+
+ARMED_IDLE_ESC = 0.055
+"""ESC command of armed, spinning-but-idle motors on the ground (PX4 DSHOT_MIN default)."""
+
+
+class VehicleIO(Protocol):
+    """What the autopilot reads from and writes to its vehicle."""
+
+    time_s: float
+
+    def read_rates(self) -> Vec3: ...
+    def read_euler(self) -> Vec3: ...
+    def read_position_velocity(self) -> tuple[float, float, float, float, float, float]: ...
+    def set_motor_commands(self, u0: float, u1: float, u2: float, u3: float) -> None: ...
+    def check_health(self) -> str | None: ...
+
+
+class Autopilot:
+    """PX4-style multicopter autopilot for one vehicle."""
+
+    def __init__(
+        self,
+        params: Parameters | None = None,
+        physics_hz: float = 250.0,
+        position_hz: float = 50.0,
+        origin: GeoOrigin | None = None,
+        attitude_hz: float = 125.0,
+    ) -> None:
+        div = physics_hz / position_hz
+        if position_hz < 50.0 or abs(div - round(div)) > 1e-9:
+            raise ValueError(
+                f"position_hz must be >= 50 and divide physics_hz ({physics_hz}), got "
+                f"{position_hz}")
+        att_div = physics_hz / attitude_hz
+        if attitude_hz < position_hz or abs(att_div - round(att_div)) > 1e-9:
+            raise ValueError(
+                f"attitude_hz ({attitude_hz}) must divide physics_hz ({physics_hz}) and be at "
+                f"least position_hz ({position_hz})")
+        self._att_div = int(round(att_div))
+        self.params = params or Parameters()
+        self.physics_dt = 1.0 / physics_hz
+        self.position_dt = 1.0 / position_hz
+        self._div = int(round(div))
+        self.commander = Commander(self.params, origin)
+        self.pos_ctrl = PositionController(self.params, self.position_dt)
+        self.att_ctrl = AttitudeController(self.params)
+        self.rate_ctrl = RateController(self.params, self.physics_dt)
+        self.mixer = QuadXMixer(self.params["THR_MDL_FAC"])
+        self.params.subscribe(self._on_param)
+        self._tick = 0
+        self.setpoint = ControlSetpoint("off")
+        self.q_sp: Quat = (1.0, 0.0, 0.0, 0.0)
+        self.thrust = 0.0
+        self.yawspeed = 0.0
+        self.rates_sp: Vec3 = (0.0, 0.0, 0.0)
+        self.torque: Vec3 = (0.0, 0.0, 0.0)
+        self._fixed_esc: float | None = 0.0
+
+    def _on_param(self, name: str, value: float) -> None:
+        self.pos_ctrl.configure(self.params)
+        self.att_ctrl.configure(self.params)
+        self.rate_ctrl.configure(self.params)
+        self.mixer.set_thrust_model(self.params["THR_MDL_FAC"])
+
+    def step(self, io: VehicleIO) -> None:
+        """One physics-rate control step: write the ESC commands for the coming step."""
+        tick = self._tick
+        self._tick = tick + 1
+        if tick % self._div == 0:
+            self._outer(io)
+        fixed = self._fixed_esc
+        if fixed is not None:
+            io.set_motor_commands(fixed, fixed, fixed, fixed)
+            return
+        if tick % self._att_div == 0:
+            phi, theta, psi = io.read_euler()
+            q = quat_from_euler(phi, theta, psi)
+            self.rates_sp = self.att_ctrl.update(q, self.q_sp, self.yawspeed)
+        rsp = self.rates_sp
+        mixer = self.mixer
+        self.torque = tq = self.rate_ctrl.update(
+            io.read_rates(), rsp, mixer.sat_pos, mixer.sat_neg, self.commander.landed)
+        io.set_motor_commands(*mixer.mix(self.thrust, tq[0], tq[1], tq[2]))
+
+    def _outer(self, io: VehicleIO) -> None:
+        """Position-rate step: health, commander, position/velocity control."""
+        cmd = self.commander
+        now = io.time_s
+        crash = io.check_health()
+        if crash is not None:
+            cmd.on_crash(crash, now)
+        n, e, d, vn, ve, vd = io.read_position_velocity()
+        roll, pitch, yaw = io.read_euler()
+        yaw = wrap_pi(yaw)
+        est = VehicleEstimate((n, e, d), (vn, ve, vd), roll, pitch, yaw)
+        self.setpoint = sp = cmd.update(now, self.position_dt, est)
+        kind = sp.kind
+        if kind == "off" or kind == "idle":
+            self._fixed_esc = 0.0 if kind == "off" else ARMED_IDLE_ESC
+            self.pos_ctrl.reset()
+            self.rate_ctrl.reset()
+            self.thrust = cmd.thrust_sp = 0.0
+            return
+        self._fixed_esc = None
+        yaw_sp = yaw if math.isnan(sp.yaw) else sp.yaw
+        if kind == "attitude":
+            self.q_sp = quat_from_euler(sp.roll, sp.pitch, yaw_sp)
+            self.thrust = sp.thrust
+        else:
+            thr = self.pos_ctrl.update((n, e, d), (vn, ve, vd), sp.pos, sp.vel, sp.acc,
+                                       sp.tilt_max)
+            self.q_sp, self.thrust = thrust_to_attitude(thr, yaw_sp)
+        self.yawspeed = sp.yawspeed
+        cmd.thrust_sp = self.thrust

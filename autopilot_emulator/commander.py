@@ -1,0 +1,645 @@
+"""The commander: arming, flight modes, land detection, failsafes, and the setpoint each mode
+hands to the position/attitude controllers.
+
+It takes the structures of ``autopilot_emulator.messages`` (the MAVLink endpoint decodes into
+them) and answers each with a ``Result``. Time comes from the simulation clock (``now`` in
+seconds) that the caller passes in; the commander never reads a wall clock.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+from pymavlink.dialects.v20 import common as mavlink
+
+from autopilot_emulator.messages import (
+    ACCEPTED,
+    DENIED,
+    FORCE_MAGIC,
+    FORCE_SETPOINT,
+    FRAME_BODY_NED,
+    FRAME_LOCAL_NED,
+    IGNORE_AX,
+    IGNORE_AY,
+    IGNORE_AZ,
+    IGNORE_PX,
+    IGNORE_PY,
+    IGNORE_PZ,
+    IGNORE_VX,
+    IGNORE_VY,
+    IGNORE_VZ,
+    IGNORE_YAW,
+    IGNORE_YAW_RATE,
+    MANUAL_AXIS_UNUSED,
+    TEMPORARILY_REJECTED,
+    UNSUPPORTED,
+    CommandLong,
+    LandedState,
+    ManualControl,
+    NavState,
+    PositionTarget,
+    Result,
+)
+from autopilot_emulator.params import Parameters
+from sim_bridge.frames import GeoOrigin, heading_to_ned, wrap_pi
+
+NAN = float("nan")
+_isnan = math.isnan
+MAX_POSITION_M = 10_000.0
+"""Offboard positions beyond this distance from the origin are refused as nonsense."""
+MAX_ACCEL_M_S2 = 20.0
+"""Offboard acceleration feed-forward is clamped to this magnitude per axis."""
+ALTITUDE_REACHED_M = 0.8
+"""Takeoff counts as done within this altitude error (PX4 NAV_MC_ALT_RAD)."""
+
+# STATUSTEXT severities.
+SEV_CRITICAL = mavlink.MAV_SEVERITY_CRITICAL
+SEV_WARNING = mavlink.MAV_SEVERITY_WARNING
+SEV_INFO = mavlink.MAV_SEVERITY_INFO
+
+
+@dataclass(slots=True)
+class ControlSetpoint:
+    """What the controllers are asked to do for the next position-loop period.
+
+    ``kind`` is "off" (motors stopped), "idle" (armed on the ground, motors at idle),
+    "attitude" (roll/pitch angles, yaw rate and collective thrust: MANUAL/STABILIZED) or
+    "position" (NED position / velocity / acceleration with NaN for free components).
+    """
+
+    kind: str = "off"
+    pos: tuple[float, float, float] = (NAN, NAN, NAN)
+    vel: tuple[float, float, float] = (NAN, NAN, NAN)
+    acc: tuple[float, float, float] = (NAN, NAN, NAN)
+    yaw: float = NAN
+    yawspeed: float = 0.0
+    roll: float = 0.0
+    pitch: float = 0.0
+    thrust: float = 0.0
+    tilt_max: float | None = None
+
+
+@dataclass(slots=True)
+class VehicleEstimate:
+    """The navigation solution the commander works from (truth in this simulator)."""
+
+    pos: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    vel: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    roll: float = 0.0
+    pitch: float = 0.0
+    yaw: float = 0.0
+
+
+@dataclass
+class Home:
+    north_m: float
+    east_m: float
+    down_m: float
+    yaw_rad: float
+
+
+@dataclass
+class _Sticks:
+    """MANUAL_CONTROL normalised: pitch, roll, yaw in [-1, 1]; throttle in [0, 1]."""
+
+    pitch: float = 0.0
+    roll: float = 0.0
+    yaw: float = 0.0
+    throttle: float = 0.5
+
+
+@dataclass
+class CommanderCounters:
+    setpoints_accepted: int = 0
+    setpoints_rejected: int = 0
+    manual_accepted: int = 0
+    manual_rejected: int = 0
+    commands: dict[str, int] = field(default_factory=dict)
+
+
+class Commander:
+    """Arming, modes and failsafes of one vehicle."""
+
+    def __init__(self, params: Parameters, origin: GeoOrigin | None = None) -> None:
+        self.params = params
+        self.origin = origin or GeoOrigin()
+        self.armed = False
+        self.nav_state = NavState.AUTO_LOITER  # PX4 without RC boots into Hold
+        self.landed = True
+        self.crashed: str | None = None
+        self.failsafe: str | None = None
+        self.home: Home | None = None
+        self.est = VehicleEstimate()
+        self.thrust_sp = 0.0
+        self.statustext: list[tuple[int, str]] = []
+        self.counters = CommanderCounters()
+        self.mode_history: list[tuple[float, NavState]] = [(0.0, self.nav_state)]
+        self._now = 0.0
+        self._arm_time = 0.0
+        self._took_off = False
+        self._landed_timer = 0.0
+        self._landed_since = 0.0
+        self._ground_down = 0.0
+        self._offboard_sp: PositionTarget | None = None
+        self._offboard_time = -math.inf
+        self._offboard_first_time = -math.inf
+        self._manual: _Sticks | None = None
+        self._manual_time = -math.inf
+        self._hold: tuple[float, float, float] | None = None
+        self._hold_yaw = 0.0
+        self._yaw_sp = 0.0
+        self._takeoff_target_down = 0.0
+        self._rtl_phase = ""
+        self._climb_intent = False
+
+    # -- reporting --------------------------------------------------------------------------
+    def _say(self, severity: int, text: str) -> None:
+        self.statustext.append((severity, text))
+
+    def _reject(self, result: int, reason: str, severity: int = SEV_WARNING) -> Result:
+        self._say(severity, reason)
+        return Result(result, reason)
+
+    @property
+    def landed_state(self) -> LandedState:
+        if self.landed:
+            return LandedState.ON_GROUND
+        if self.nav_state is NavState.AUTO_TAKEOFF:
+            return LandedState.TAKEOFF
+        if self.nav_state is NavState.AUTO_LAND or self._rtl_phase == "land":
+            return LandedState.LANDING
+        return LandedState.IN_AIR
+
+    def offboard_stream_ok(self, now: float) -> bool:
+        """A setpoint stream is present: the last setpoint is younger than COM_OF_LOSS_T."""
+        return now - self._offboard_time <= self.params["COM_OF_LOSS_T"]
+
+    def manual_ok(self, now: float) -> bool:
+        return self._manual is not None and now - self._manual_time <= self.params["COM_RC_LOSS_T"]
+
+    # -- commands ---------------------------------------------------------------------------
+    def handle_command(self, cmd: CommandLong, now: float) -> Result:
+        """Execute a COMMAND_LONG; every call returns the result to ACK with."""
+        self._now = now
+        c = cmd.command
+        p = cmd.params
+        name = mavlink.enums["MAV_CMD"][c].name if c in mavlink.enums["MAV_CMD"] else str(c)
+        self.counters.commands[name] = self.counters.commands.get(name, 0) + 1
+        if c == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
+            force = p[1] == FORCE_MAGIC
+            if p[0] == 1.0:
+                return self.arm(now, force)
+            if p[0] == 0.0:
+                return self.disarm(now, force)
+            return self._reject(DENIED, f"arm/disarm: param1 {p[0]} is neither 0 nor 1")
+        if c == mavlink.MAV_CMD_DO_SET_MODE:
+            if math.isnan(p[1]) or math.isnan(p[2]):
+                return self._reject(DENIED, "set mode: main or sub mode is NaN")
+            if not int(p[0]) & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+                return self._reject(UNSUPPORTED, "set mode: only PX4 custom modes are supported")
+            state = NavState.from_px4(int(p[1]), int(p[2]))
+            if state is None:
+                return self._reject(
+                    UNSUPPORTED, f"set mode: PX4 mode {int(p[1])}/{int(p[2])} not supported")
+            return self.set_mode(state, now)
+        if c == mavlink.MAV_CMD_NAV_TAKEOFF:
+            return self.takeoff(now, altitude_amsl_m=p[6], yaw_deg=p[3])
+        if c == mavlink.MAV_CMD_NAV_LAND:
+            return self.set_mode(NavState.AUTO_LAND, now)
+        if c == mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH:
+            return self.set_mode(NavState.AUTO_RTL, now)
+        return self._reject(UNSUPPORTED, f"command {name} not supported")
+
+    def arm(self, now: float, force: bool = False) -> Result:
+        if self.armed:
+            return Result(ACCEPTED)
+        if self.crashed is not None:
+            return self._reject(DENIED, f"Arming denied: vehicle crashed ({self.crashed})",
+                                SEV_CRITICAL)
+        if not force:
+            reason = self._arming_check(now)
+            if reason:
+                return self._reject(TEMPORARILY_REJECTED, f"Arming denied: {reason}",
+                                    SEV_CRITICAL)
+        self.armed = True
+        self._arm_time = now
+        self._took_off = False
+        self._landed_timer = 0.0
+        self._ground_down = self.est.pos[2]
+        if self.landed:
+            self.home = Home(*self.est.pos, self.est.yaw)
+        self._enter(self.nav_state, now)
+        self._say(SEV_INFO, "Armed by external command")
+        return Result(ACCEPTED)
+
+    def _arming_check(self, now: float) -> str:
+        if not self.landed:
+            return "not landed"
+        tilt = math.acos(max(-1.0, min(1.0, math.cos(self.est.roll) * math.cos(self.est.pitch))))
+        if tilt > math.radians(60.0):
+            return f"vehicle tilted {math.degrees(tilt):.0f} deg"
+        state = self.nav_state
+        if state in (NavState.AUTO_LAND, NavState.AUTO_RTL):
+            return f"arming not allowed in {state.px4_name}"
+        if state is NavState.OFFBOARD and not self.offboard_stream_ok(now):
+            return "offboard setpoints missing"
+        if state.is_manual:
+            if not self.manual_ok(now):
+                return "manual control lost"
+            assert self._manual is not None
+            limit = 0.2 if state in (NavState.MANUAL, NavState.STABILIZED) else 0.6
+            if self._manual.throttle > limit:
+                return f"throttle above {limit:.0%}"
+        return ""
+
+    def disarm(self, now: float, force: bool = False, reason: str = "external command") -> Result:
+        if not self.armed:
+            return Result(ACCEPTED)
+        if not self.landed and not force:
+            return self._reject(TEMPORARILY_REJECTED, "Disarming denied: not landed")
+        self.armed = False
+        self._say(SEV_INFO, f"Disarmed by {reason}")
+        return Result(ACCEPTED)
+
+    def set_mode(self, state: NavState, now: float) -> Result:
+        """Switch flight mode; refused when the mode's inputs are missing."""
+        if state is NavState.OFFBOARD and not self.offboard_stream_ok(now):
+            return self._reject(TEMPORARILY_REJECTED, "Switching to OFFBOARD denied: no "
+                                "offboard setpoint stream")
+        if state.is_manual and not self.manual_ok(now):
+            return self._reject(TEMPORARILY_REJECTED, f"Switching to {state.px4_name} denied: "
+                                "no manual control input")
+        if state is NavState.AUTO_RTL and self.home is None:
+            return self._reject(TEMPORARILY_REJECTED, "Return denied: no home position")
+        if state is NavState.AUTO_TAKEOFF:
+            self._takeoff_target_down = self._takeoff_down(NAN)
+        self.failsafe = None
+        self._enter(state, now)
+        return Result(ACCEPTED)
+
+    def takeoff(self, now: float, altitude_amsl_m: float = NAN, yaw_deg: float = NAN) -> Result:
+        """NAV_TAKEOFF: climb to altitude_amsl_m (NaN: MIS_TAKEOFF_ALT above home)."""
+        if self.crashed is not None:
+            return self._reject(DENIED, "Takeoff denied: vehicle crashed")
+        if not self.armed:
+            return self._reject(TEMPORARILY_REJECTED, "Takeoff denied: not armed")
+        if not math.isnan(altitude_amsl_m) and not math.isfinite(altitude_amsl_m):
+            return self._reject(DENIED, "Takeoff denied: altitude is not finite")
+        target_down = self._takeoff_down(altitude_amsl_m)
+        if target_down > self.est.pos[2] - 0.5 and self.landed:
+            return self._reject(DENIED, "Takeoff denied: target altitude below 0.5 m")
+        self._takeoff_target_down = target_down
+        self.failsafe = None
+        self._enter(NavState.AUTO_TAKEOFF, now)
+        if math.isfinite(yaw_deg):
+            self._hold_yaw = math.radians(yaw_deg)
+        return Result(ACCEPTED)
+
+    def _takeoff_down(self, altitude_amsl_m: float) -> float:
+        home_down = self.home.down_m if self.home else self.est.pos[2]
+        if math.isnan(altitude_amsl_m):
+            return home_down - self.params["MIS_TAKEOFF_ALT"]
+        return self.origin.alt_m - altitude_amsl_m
+
+    def _enter(self, state: NavState, now: float) -> None:
+        if state is not self.nav_state:
+            self.nav_state = state
+            self.mode_history.append((now, state))
+        pos = self.est.pos
+        self._hold = pos
+        self._hold_yaw = self.est.yaw
+        self._yaw_sp = self.est.yaw
+        self._rtl_phase = "climb" if state is NavState.AUTO_RTL else ""
+
+    # -- setpoints --------------------------------------------------------------------------
+    def set_position_target(self, sp: PositionTarget, now: float) -> Result:
+        """Store an offboard setpoint after validation; it acts while in OFFBOARD."""
+        reason = self._validate_target(sp)
+        if reason:
+            self.counters.setpoints_rejected += 1
+            return self._reject(DENIED, f"Offboard setpoint rejected: {reason}")
+        self.counters.setpoints_accepted += 1
+        if not self.offboard_stream_ok(now):
+            self._offboard_first_time = now
+        self._offboard_sp = sp
+        self._offboard_time = now
+        return Result(ACCEPTED)
+
+    @staticmethod
+    def _validate_target(sp: PositionTarget) -> str:
+        if sp.frame not in (FRAME_LOCAL_NED, FRAME_BODY_NED):
+            return f"frame {sp.frame} not supported (LOCAL_NED=1, BODY_NED=8)"
+        m = sp.type_mask
+        if m & FORCE_SETPOINT:
+            return "force setpoints (type_mask 0x200) not supported"
+        fields = (
+            (IGNORE_PX, "x", sp.x), (IGNORE_PY, "y", sp.y), (IGNORE_PZ, "z", sp.z),
+            (IGNORE_VX, "vx", sp.vx), (IGNORE_VY, "vy", sp.vy), (IGNORE_VZ, "vz", sp.vz),
+            (IGNORE_AX, "afx", sp.afx), (IGNORE_AY, "afy", sp.afy), (IGNORE_AZ, "afz", sp.afz),
+            (IGNORE_YAW, "yaw", sp.yaw), (IGNORE_YAW_RATE, "yaw_rate", sp.yaw_rate),
+        )
+        used = 0
+        for bit, name, value in fields:
+            if not m & bit:
+                used += bit <= IGNORE_AZ
+                if not math.isfinite(value):
+                    return f"{name} is {value}"
+                if bit <= IGNORE_PZ and abs(value) > MAX_POSITION_M:
+                    return f"{name} = {value:g} m beyond {MAX_POSITION_M:g} m"
+        if used == 0:
+            return "no position, velocity or acceleration component in use"
+        if sp.frame == FRAME_BODY_NED and (m & 0x7) != 0x7:
+            return "BODY_NED position setpoints are not supported (velocity only)"
+        return ""
+
+    def set_manual_control(self, mc: ManualControl, now: float) -> Result:
+        """Store stick input (QGC virtual joystick, an RC via the GCS)."""
+        vals = (mc.x, mc.y, mc.r)
+        if any(v == MANUAL_AXIS_UNUSED for v in (*vals, mc.z)):
+            self.counters.manual_rejected += 1
+            return self._reject(DENIED, "MANUAL_CONTROL: all of x, y, z, r are required")
+        if any(not -1000 <= v <= 1000 for v in vals) or not 0 <= mc.z <= 1000:
+            self.counters.manual_rejected += 1
+            return self._reject(DENIED, f"MANUAL_CONTROL out of range: x={mc.x} y={mc.y} "
+                                f"z={mc.z} r={mc.r}")
+        self.counters.manual_accepted += 1
+        self._manual = _Sticks(mc.x / 1000.0, mc.y / 1000.0, mc.r / 1000.0, mc.z / 1000.0)
+        self._manual_time = now
+        return Result(ACCEPTED)
+
+    def on_crash(self, reason: str, now: float) -> None:
+        if self.crashed is None:
+            self.crashed = reason
+            self.armed = False
+            self._say(SEV_CRITICAL, f"Crash detected: {reason}")
+
+    # -- the periodic update ----------------------------------------------------------------
+    def update(self, now: float, dt: float, est: VehicleEstimate) -> ControlSetpoint:
+        """Run failsafes and the land detector; return the controllers' setpoint."""
+        self._now = now
+        self.est = est
+        if self.crashed is not None or not self.armed:
+            self.landed = True
+            return ControlSetpoint("off")
+        self._failsafes(now)
+        sp = self._mode_setpoint(now, dt)
+        self._land_detector(now, dt, sp)
+        if not self.armed:
+            return ControlSetpoint("off")
+        if self.landed and not self._climb_intent:
+            return ControlSetpoint("idle")
+        return sp
+
+    def _failsafes(self, now: float) -> None:
+        state = self.nav_state
+        if state is NavState.OFFBOARD and not self.offboard_stream_ok(now):
+            self._fallback(self.params["COM_OBL_RC_ACT"], "offboard setpoints lost", now)
+        elif state.is_manual and not self.manual_ok(now):
+            action = {1: 5, 2: 3, 3: 4, 5: 6, 6: 7}.get(int(self.params["NAV_RCL_ACT"]), 5)
+            self._fallback(action, "manual control lost", now)
+
+    def _fallback(self, action: float, why: str, now: float) -> None:
+        """Failsafe action in COM_OBL_RC_ACT numbering."""
+        a = int(action)
+        target = {0: NavState.POSCTL, 1: NavState.ALTCTL, 2: NavState.STABILIZED,
+                  3: NavState.AUTO_RTL, 4: NavState.AUTO_LAND, 5: NavState.AUTO_LOITER}.get(a)
+        if a == 6:
+            self.disarm(now, force=True, reason=f"failsafe ({why}): terminate")
+            self.failsafe = why
+            return
+        if a == 7:
+            self.disarm(now, force=True, reason=f"failsafe ({why})")
+            self.failsafe = why
+            return
+        if target is None:
+            target = NavState.AUTO_LOITER
+        if target.is_manual and not self.manual_ok(now):
+            target = NavState.AUTO_LOITER
+        if target is NavState.AUTO_RTL and self.home is None:
+            target = NavState.AUTO_LAND
+        self.failsafe = why
+        self._say(SEV_CRITICAL, f"Failsafe: {why}, switching to {target.px4_name}")
+        self._enter(target, now)
+
+    def _mode_setpoint(self, now: float, dt: float) -> ControlSetpoint:
+        state = self.nav_state
+        est = self.est
+        prm = self.params
+        self._climb_intent = False
+        if state is NavState.OFFBOARD:
+            return self._offboard_setpoint(dt)
+        if state is NavState.AUTO_LOITER:
+            return self._hold_setpoint()
+        if state is NavState.AUTO_TAKEOFF:
+            assert self._hold is not None
+            target = self._takeoff_target_down
+            if not self.armed:
+                return ControlSetpoint("off")
+            if abs(est.pos[2] - target) < ALTITUDE_REACHED_M and not self.landed:
+                self._say(SEV_INFO, "Takeoff complete, switching to LOITER")
+                self._enter(NavState.AUTO_LOITER, now)
+                self._hold = (self._hold[0], self._hold[1], target)
+                return self._hold_setpoint()
+            self._climb_intent = True
+            vz = min(max((target - est.pos[2]) * prm["MPC_Z_P"], -prm["MPC_TKO_SPEED"]),
+                     prm["MPC_Z_VEL_MAX_DN"])
+            return ControlSetpoint("position", pos=(self._hold[0], self._hold[1], NAN),
+                                   vel=(NAN, NAN, vz), yaw=self._hold_yaw)
+        if state is NavState.AUTO_LAND:
+            return self._land_setpoint()
+        if state is NavState.AUTO_RTL:
+            return self._rtl_setpoint()
+        return self._manual_setpoint(dt)
+
+    def _hold_setpoint(self) -> ControlSetpoint:
+        assert self._hold is not None
+        if self.landed:
+            return ControlSetpoint("idle")
+        return ControlSetpoint("position", pos=self._hold, yaw=self._hold_yaw)
+
+    def _land_setpoint(self) -> ControlSetpoint:
+        assert self._hold is not None
+        prm = self.params
+        home_down = self.home.down_m if self.home else self._ground_down
+        height = home_down - self.est.pos[2]
+        speed = prm["MPC_Z_VEL_MAX_DN"] if height > prm["MPC_LAND_ALT1"] else prm["MPC_LAND_SPEED"]
+        return ControlSetpoint("position", pos=(self._hold[0], self._hold[1], NAN),
+                               vel=(NAN, NAN, speed), yaw=self._hold_yaw,
+                               tilt_max=math.radians(prm["MPC_TILTMAX_LND"]))
+
+    def _rtl_setpoint(self) -> ControlSetpoint:
+        assert self.home is not None and self._hold is not None
+        prm = self.params
+        est = self.est
+        home = self.home
+        return_down = min(home.down_m - prm["RTL_RETURN_ALT"], est.pos[2])
+        if self._rtl_phase == "climb":
+            self._hold = (self._hold[0], self._hold[1], min(self._hold[2], return_down))
+            if est.pos[2] - self._hold[2] < ALTITUDE_REACHED_M:
+                self._rtl_phase = "return"
+            self._climb_intent = True
+            return ControlSetpoint("position", pos=self._hold, yaw=self._hold_yaw)
+        if self._rtl_phase == "return":
+            dn, de = home.north_m - est.pos[0], home.east_m - est.pos[1]
+            dist = math.hypot(dn, de)
+            if dist < prm["NAV_ACC_RAD"] and math.hypot(est.vel[0], est.vel[1]) < 0.5:
+                self._rtl_phase = "land"
+                self._hold = (home.north_m, home.east_m, est.pos[2])
+            else:
+                speed = min(prm["MPC_XY_CRUISE"], dist * prm["MPC_XY_P"])
+                yaw = math.atan2(de, dn) if dist > 2.0 else self._hold_yaw
+                self._hold_yaw = yaw
+                return ControlSetpoint("position", pos=(NAN, NAN, self._hold[2]),
+                                       vel=(dn / dist * speed, de / dist * speed, NAN), yaw=yaw)
+        return self._land_setpoint()
+
+    def _offboard_setpoint(self, dt: float) -> ControlSetpoint:
+        sp = self._offboard_sp
+        assert sp is not None
+        prm = self.params
+        m = sp.type_mask
+        est = self.est
+        pos = (NAN if m & IGNORE_PX else sp.x, NAN if m & IGNORE_PY else sp.y,
+               NAN if m & IGNORE_PZ else sp.z)
+        vel = (NAN if m & IGNORE_VX else sp.vx, NAN if m & IGNORE_VY else sp.vy,
+               NAN if m & IGNORE_VZ else sp.vz)
+        acc = (NAN if m & IGNORE_AX else sp.afx, NAN if m & IGNORE_AY else sp.afy,
+               NAN if m & IGNORE_AZ else sp.afz)
+        if sp.frame == FRAME_BODY_NED:
+            pos = (NAN, NAN, NAN)
+            vn, ve = heading_to_ned(vel[0], vel[1], est.yaw)
+            an, ae = heading_to_ned(acc[0], acc[1], est.yaw)
+            vel = (vn, ve, vel[2])
+            acc = (an, ae, acc[2])
+        # Clamp to the PX4 limits (the controller would limit them anyway).
+        vmax = prm["MPC_XY_VEL_MAX"]
+        vh = math.hypot(vel[0], vel[1])
+        if vh > vmax:
+            vel = (vel[0] / vh * vmax, vel[1] / vh * vmax, vel[2])
+        if not _isnan(vel[2]):
+            vel = (vel[0], vel[1], min(max(vel[2], -prm["MPC_Z_VEL_MAX_UP"]),
+                                       prm["MPC_Z_VEL_MAX_DN"]))
+        acc = tuple(a if _isnan(a) else min(max(a, -MAX_ACCEL_M_S2), MAX_ACCEL_M_S2)
+                    for a in acc)  # type: ignore[assignment]
+        yawspeed = 0.0
+        if not m & IGNORE_YAW:
+            self._yaw_sp = wrap_pi(sp.yaw)
+        if not m & IGNORE_YAW_RATE:
+            ymax = math.radians(prm["MC_YAWRATE_MAX"])
+            yawspeed = min(max(sp.yaw_rate, -ymax), ymax)
+            if m & IGNORE_YAW:
+                self._yaw_sp = self._integrate_yaw(yawspeed, dt)
+        self._climb_intent = self._wants_climb(pos, vel)
+        return ControlSetpoint("position", pos=pos, vel=vel, acc=acc, yaw=self._yaw_sp,  # type: ignore[arg-type]
+                               yawspeed=yawspeed)
+
+    def _integrate_yaw(self, yawspeed: float, dt: float) -> float:
+        """Yaw setpoint driven by a rate, kept within 30 deg of the actual heading."""
+        yaw = wrap_pi(self._yaw_sp + yawspeed * dt)
+        err = wrap_pi(yaw - self.est.yaw)
+        lim = math.radians(30.0)
+        if abs(err) > lim:
+            yaw = wrap_pi(self.est.yaw + math.copysign(lim, err))
+        return yaw
+
+    def _wants_climb(self, pos: tuple[float, float, float], vel: tuple[float, float, float]
+                     ) -> bool:
+        if not self.landed:
+            return True
+        up_pos = not _isnan(pos[2]) and pos[2] < self.est.pos[2] - 0.3
+        up_vel = not _isnan(vel[2]) and vel[2] < -0.2
+        return up_pos or up_vel
+
+    def _manual_setpoint(self, dt: float) -> ControlSetpoint:
+        st = self._manual or _Sticks()
+        prm = self.params
+        est = self.est
+        state = self.nav_state
+        ymax = math.radians(prm["MPC_MAN_Y_MAX"])
+        yawspeed = st.yaw * ymax
+        self._yaw_sp = self._integrate_yaw(yawspeed, dt)
+        tilt = math.radians(prm["MPC_MAN_TILT_MAX"])
+        if state in (NavState.MANUAL, NavState.STABILIZED):
+            thr_min = prm["MPC_MANTHR_MIN"]
+            thrust = thr_min + st.throttle * (prm["MPC_THR_MAX"] - thr_min)
+            self._climb_intent = st.throttle > 0.15
+            return ControlSetpoint("attitude", roll=st.roll * tilt, pitch=-st.pitch * tilt,
+                                   yaw=self._yaw_sp, yawspeed=yawspeed, thrust=thrust)
+        # ALTCTL / POSCTL: throttle stick -> climb rate, centred = hold altitude.
+        assert self._hold is not None
+        dz = prm["MPC_HOLD_DZ"]
+        stick_z = 2.0 * st.throttle - 1.0
+        hold_n, hold_e, hold_d = self._hold
+        if abs(stick_z) <= dz:
+            vz = NAN
+            if _isnan(hold_d):
+                hold_d = est.pos[2]
+        else:
+            s = (abs(stick_z) - dz) / (1.0 - dz)
+            vz = -s * prm["MPC_Z_VEL_MAX_UP"] if stick_z > 0 else s * prm["MPC_Z_VEL_MAX_DN"]
+            hold_d = NAN
+        self._climb_intent = stick_z > dz
+        if state is NavState.ALTCTL:
+            ax, ay = heading_to_ned(9.80665 * math.tan(st.pitch * tilt),
+                                    9.80665 * math.tan(st.roll * tilt), est.yaw)
+            self._hold = (NAN, NAN, hold_d)
+            return ControlSetpoint("position", pos=(NAN, NAN, hold_d), vel=(NAN, NAN, vz),
+                                   acc=(ax, ay, NAN), yaw=self._yaw_sp, yawspeed=yawspeed)
+        # POSCTL: sticks -> horizontal velocity along the heading, centred = hold position.
+        vmax = prm["MPC_VEL_MANUAL"]
+        sx = st.pitch if abs(st.pitch) > dz else 0.0
+        sy = st.roll if abs(st.roll) > dz else 0.0
+        if sx or sy:
+            vn, ve = heading_to_ned(sx * vmax, sy * vmax, est.yaw)
+            hold_n = hold_e = NAN
+        else:
+            vn = ve = NAN
+            if _isnan(hold_n):
+                if math.hypot(est.vel[0], est.vel[1]) < 0.3:
+                    hold_n, hold_e = est.pos[0], est.pos[1]
+                else:
+                    vn = ve = 0.0  # brake first, then lock the position
+        self._hold = (hold_n, hold_e, hold_d)
+        return ControlSetpoint("position", pos=self._hold, vel=(vn, ve, vz),
+                               yaw=self._yaw_sp, yawspeed=yawspeed)
+
+    # -- land detector ----------------------------------------------------------------------
+    def _land_detector(self, now: float, dt: float, sp: ControlSetpoint) -> None:
+        prm = self.params
+        est = self.est
+        vz = est.vel[2]
+        if self.landed:
+            climbing = -vz > 0.3 or (self._ground_down - est.pos[2]) > 0.4
+            if self._climb_intent and climbing:
+                self.landed = False
+                self._took_off = True
+                self._landed_timer = 0.0
+                self._say(SEV_INFO, "Takeoff detected")
+            elif prm["COM_DISARM_PRFLT"] > 0 and not self._took_off and \
+                    now - self._arm_time > prm["COM_DISARM_PRFLT"]:
+                self.disarm(now, reason="auto-disarm: no takeoff")
+            elif self._took_off and prm["COM_DISARM_LAND"] >= 0 and \
+                    now - self._landed_since > prm["COM_DISARM_LAND"]:
+                self.disarm(now, reason="auto-disarm after landing")
+            return
+        hover = prm["MPC_THR_HOVER"]
+        thr_min = prm["MPC_THR_MIN"]
+        low_thrust = thr_min + (hover - thr_min) * 0.3
+        if sp.kind == "attitude":
+            descend = sp.thrust <= low_thrust
+        else:
+            descend = (not _isnan(sp.vel[2]) and sp.vel[2] > 0.1) or (
+                not _isnan(sp.pos[2]) and sp.pos[2] > est.pos[2] + 0.3)
+        ground_contact = (abs(vz) < prm["LNDMC_Z_VEL_MAX"]
+                          and math.hypot(est.vel[0], est.vel[1]) < prm["LNDMC_XY_VEL_MAX"]
+                          and descend)
+        if ground_contact and self.thrust_sp <= low_thrust:
+            self._landed_timer += dt
+            if self._landed_timer >= prm["LNDMC_TRIG_TIME"]:
+                self.landed = True
+                self._landed_since = now
+                self._ground_down = est.pos[2]
+                self._say(SEV_INFO, "Landing detected")
+        else:
+            self._landed_timer = 0.0

@@ -1,0 +1,207 @@
+"""The autopilot's parameters: PX4 names, PX4 units, defaults tuned for the JSBSim F450.
+
+One table is the single source of every controller and commander constant. Each entry says its
+unit and where its default comes from:
+
+- "PX4" : the PX4-Autopilot default (module yaml / params.c, v1.14-v1.15), kept unchanged.
+- "F450": tuned for the JSBSim F450 (1.4 kg, Ixx = Iyy = 0.019 kg m^2, four DJI E305 / 9450
+  with about 4:1 thrust to weight, 42 ms thrust time constant) against the step-response
+  bounds that ``counterdrone validate-flight`` measures; the note says what was measured.
+
+``Parameters`` is what the MAVLink PARAM protocol serves: names are at most 16 characters,
+INT32 values travel bytewise in the float field.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+
+FLOAT = "FLOAT"
+INT32 = "INT32"
+
+
+@dataclass(frozen=True)
+class ParamSpec:
+    """One parameter: name, type, default, bounds, unit and the origin of the default."""
+
+    name: str
+    kind: str
+    default: float
+    min: float
+    max: float
+    unit: str
+    source: str
+
+
+def _f(name: str, default: float, lo: float, hi: float, unit: str, source: str) -> ParamSpec:
+    return ParamSpec(name, FLOAT, default, lo, hi, unit, source)
+
+
+def _i(name: str, default: int, lo: int, hi: int, unit: str, source: str) -> ParamSpec:
+    return ParamSpec(name, INT32, float(default), float(lo), float(hi), unit, source)
+
+
+PARAM_SPECS: tuple[ParamSpec, ...] = (
+    # Position and velocity control [mc_pos_control_params.c].
+    _f("MPC_XY_P", 0.95, 0.0, 2.0, "1/s", "PX4"),
+    _f("MPC_Z_P", 1.0, 0.0, 1.5, "1/s", "PX4"),
+    _f(
+        "MPC_XY_VEL_P_ACC", 3.0, 1.2, 5.0, "1/s",
+        "F450: PX4's 1.8 with I 0.4 overshoots a 2 m/s step by 9 % and leaves the 5 % band "
+        "only after 5.7 s (integrator tail); 3.0 (D 0.3) keeps PX4's I: 4 % and 1.0 s",
+    ),
+    _f("MPC_XY_VEL_I_ACC", 0.4, 0.0, 60.0, "1/s^2", "PX4"),
+    _f("MPC_XY_VEL_D_ACC", 0.3, 0.1, 2.0, "-", "F450: with MPC_XY_VEL_P_ACC 3.0 (PX4 0.2)"),
+    _f("MPC_Z_VEL_P_ACC", 4.0, 2.0, 15.0, "1/s", "PX4"),
+    _f("MPC_Z_VEL_I_ACC", 2.0, 0.2, 3.0, "1/s^2", "PX4"),
+    _f("MPC_Z_VEL_D_ACC", 0.0, 0.0, 2.0, "-", "PX4"),
+    _f("MPC_VELD_LP", 5.0, 0.0, 10.0, "Hz", "PX4: velocity-derivative low-pass cutoff"),
+    _f(
+        "MPC_THR_HOVER", 0.27, 0.1, 0.8, "norm",
+        "F450: collective thrust (after THR_MDL_FAC) that holds the 1.4 kg F450 at 10 m: "
+        "ESC 0.416 in a settled hover, i.e. 0.4 * 0.416 + 0.6 * 0.416^2 = 0.270",
+    ),
+    _f("MPC_THR_MIN", 0.12, 0.05, 0.5, "norm", "PX4"),
+    _f("MPC_THR_MAX", 1.0, 0.0, 1.0, "norm", "PX4"),
+    _f("MPC_THR_XY_MARG", 0.3, 0.0, 0.5, "norm", "PX4"),
+    _f("MPC_MANTHR_MIN", 0.08, 0.0, 1.0, "norm", "PX4"),
+    _f("MPC_TILTMAX_AIR", 45.0, 20.0, 89.0, "deg", "PX4"),
+    _f("MPC_TILTMAX_LND", 12.0, 0.0, 89.0, "deg", "PX4: tilt limit while landing"),
+    _f("MPC_MAN_TILT_MAX", 35.0, 0.0, 90.0, "deg", "PX4"),
+    _f("MPC_MAN_Y_MAX", 150.0, 0.0, 400.0, "deg/s", "PX4"),
+    _f("MPC_XY_VEL_MAX", 12.0, 0.0, 20.0, "m/s", "PX4"),
+    _f("MPC_VEL_MANUAL", 10.0, 3.0, 20.0, "m/s", "PX4"),
+    _f("MPC_XY_CRUISE", 5.0, 3.0, 20.0, "m/s", "PX4"),
+    _f("MPC_Z_VEL_MAX_UP", 3.0, 0.5, 8.0, "m/s", "PX4"),
+    _f("MPC_Z_VEL_MAX_DN", 1.5, 0.5, 4.0, "m/s", "PX4"),
+    _f("MPC_TKO_SPEED", 1.5, 1.0, 5.0, "m/s", "PX4"),
+    _f("MPC_LAND_SPEED", 0.7, 0.6, 4.0, "m/s", "PX4"),
+    _f("MPC_LAND_ALT1", 10.0, 0.0, 122.0, "m", "PX4: below it AUTO.LAND slows to MPC_LAND_SPEED"),
+    _f("MPC_HOLD_DZ", 0.1, 0.0, 1.0, "norm", "PX4: stick deadzone for hold"),
+    _f("MPC_YAWRAUTO_MAX", 45.0, 0.0, 360.0, "deg/s", "PX4: yaw rate limit in AUTO modes"),
+    # Attitude control [mc_att_control_params.c].
+    _f(
+        "MC_ROLL_P", 6.5, 0.0, 12.0, "1/s",
+        "PX4 (v1.14 default); kept: with the F450 rate loop below it gives no attitude overshoot",
+    ),
+    _f("MC_PITCH_P", 6.5, 0.0, 12.0, "1/s", "PX4 (v1.14 default)"),
+    _f("MC_YAW_P", 2.8, 0.0, 5.0, "1/s", "PX4"),
+    _f("MC_YAW_WEIGHT", 0.4, 0.0, 1.0, "-", "PX4"),
+    _f("MC_ROLLRATE_MAX", 220.0, 0.0, 1800.0, "deg/s", "PX4"),
+    _f("MC_PITCHRATE_MAX", 220.0, 0.0, 1800.0, "deg/s", "PX4"),
+    _f("MC_YAWRATE_MAX", 200.0, 0.0, 1800.0, "deg/s", "PX4"),
+    # Rate control [mc_rate_control_params.c]; output is normalised torque for the mixer.
+    _f(
+        "MC_ROLLRATE_P", 0.05, 0.01, 0.5, "norm/(rad/s)",
+        "F450: PX4's 0.15 is for ~2:1 airframes; the F450's ~480 rad/s^2 per unit of roll "
+        "command with 42 ms motor lag rings at 0.15, 0.05 gives a damped rate loop",
+    ),
+    _f("MC_ROLLRATE_I", 0.1, 0.0, 1.0, "norm/rad", "F450: PX4 0.2 scaled with P"),
+    _f("MC_ROLLRATE_D", 0.001, 0.0, 0.01, "norm/(rad/s^2)", "F450: PX4 0.003 scaled with P"),
+    _f("MC_RR_INT_LIM", 0.3, 0.0, 1.0, "norm", "PX4"),
+    _f("MC_PITCHRATE_P", 0.05, 0.01, 0.6, "norm/(rad/s)", "F450: as MC_ROLLRATE_P"),
+    _f("MC_PITCHRATE_I", 0.1, 0.0, 1.0, "norm/rad", "F450: as MC_ROLLRATE_I"),
+    _f("MC_PITCHRATE_D", 0.001, 0.0, 0.01, "norm/(rad/s^2)", "F450: as MC_ROLLRATE_D"),
+    _f("MC_PR_INT_LIM", 0.3, 0.0, 1.0, "norm", "PX4"),
+    _f(
+        "MC_YAWRATE_P", 0.2, 0.0, 0.6, "norm/(rad/s)",
+        "PX4; the F450's yaw authority (~80 rad/s^2 per unit) makes it a damped loop",
+    ),
+    _f("MC_YAWRATE_I", 0.1, 0.0, 0.6, "norm/rad", "PX4"),
+    _f("MC_YAWRATE_D", 0.0, 0.0, 0.01, "norm/(rad/s^2)", "PX4"),
+    _f("MC_YR_INT_LIM", 0.3, 0.0, 1.0, "norm", "PX4"),
+    _f("IMU_DGYRO_CUTOFF", 30.0, 0.0, 1000.0, "Hz", "PX4: gyro-derivative low-pass for rate D"),
+    # Control allocation.
+    _f(
+        "THR_MDL_FAC", 0.6, 0.0, 1.0, "-",
+        "F450: thrust = (1-f) u + f u^2 fits the JSBSim E305/9450 static thrust over u in "
+        "[0.2, 0.8] (probe: 3.7 N at 0.2, 19.4 N at 0.5, 40.5 N at 0.8, 55.5 N at 1.0 for four)",
+    ),
+    # Commander and failsafes [commander_params.c, navigator_params.c].
+    _f("MIS_TAKEOFF_ALT", 2.5, 0.0, 200.0, "m", "PX4"),
+    _f("COM_OF_LOSS_T", 1.0, 0.0, 60.0, "s", "PX4"),
+    _i("COM_OBL_RC_ACT", 0, 0, 7, "enum", "PX4: 0 Position, 1 Altitude, 2 Manual, 3 Return, "
+       "4 Land, 5 Hold, 6 Terminate, 7 Disarm"),
+    _f("COM_RC_LOSS_T", 0.5, 0.0, 35.0, "s", "PX4"),
+    _i("NAV_RCL_ACT", 2, 0, 6, "enum", "PX4: 1 Hold, 2 Return, 3 Land, 5 Terminate, 6 Disarm"),
+    _f("COM_DISARM_LAND", 2.0, -1.0, 20.0, "s", "PX4"),
+    _f("COM_DISARM_PRFLT", 10.0, -1.0, 20.0, "s", "PX4"),
+    _f("LNDMC_Z_VEL_MAX", 0.5, 0.0, 5.0, "m/s", "PX4"),
+    _f("LNDMC_XY_VEL_MAX", 1.5, 0.0, 5.0, "m/s", "PX4"),
+    _f("LNDMC_TRIG_TIME", 1.0, 0.1, 10.0, "s", "PX4"),
+    _f("RTL_RETURN_ALT", 30.0, 0.0, 150.0, "m", "PX4 default 60; 30 suits the thesis geofence"),
+    _f("NAV_ACC_RAD", 2.0, 0.05, 200.0, "m", "PX4"),
+    _i("MAV_SYS_ID", 1, 1, 250, "-", "PX4"),
+    _i("MAV_COMP_ID", 1, 1, 250, "-", "PX4"),
+    _i("MAV_TYPE", 2, 0, 22, "enum", "PX4: 2 quadrotor"),
+    _i("SYS_AUTOSTART", 4001, 0, 9999999, "-", "PX4: generic quad X airframe id"),
+)
+
+SPECS_BY_NAME: dict[str, ParamSpec] = {spec.name: spec for spec in PARAM_SPECS}
+
+
+class ParameterError(ValueError):
+    """A parameter name or value the autopilot does not accept."""
+
+
+class Parameters:
+    """The live parameter set of one autopilot, validated against PARAM_SPECS.
+
+    Controllers read values through attribute-free ``params[name]`` lookups when they
+    (re)configure, never in the hot loop; a listener is told of every change.
+    """
+
+    def __init__(self, overrides: dict[str, float] | None = None) -> None:
+        self._values: dict[str, float] = {s.name: s.default for s in PARAM_SPECS}
+        self._listeners: list[Callable[[str, float], None]] = []
+        for name, value in (overrides or {}).items():
+            self.set(name, value)
+
+    def __getitem__(self, name: str) -> float:
+        try:
+            return self._values[name]
+        except KeyError:
+            raise ParameterError(f"unknown parameter {name!r}") from None
+
+    def __contains__(self, name: object) -> bool:
+        return name in self._values
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._values)
+
+    def __len__(self) -> int:
+        return len(self._values)
+
+    def names(self) -> list[str]:
+        """Parameter names in their fixed index order (the PARAM protocol's param_index)."""
+        return list(self._values)
+
+    def spec(self, name: str) -> ParamSpec:
+        try:
+            return SPECS_BY_NAME[name]
+        except KeyError:
+            raise ParameterError(f"unknown parameter {name!r}") from None
+
+    def set(self, name: str, value: float) -> float:
+        """Set a parameter; returns the stored value. Raises ParameterError when refused."""
+        spec = self.spec(name)
+        value = float(value)
+        if not math.isfinite(value):
+            raise ParameterError(f"{name}: value {value} is not finite")
+        if spec.kind == INT32:
+            if value != int(value):
+                raise ParameterError(f"{name}: INT32 parameter given non-integer {value}")
+        if value < spec.min or value > spec.max:
+            raise ParameterError(
+                f"{name}: {value:g} outside [{spec.min:g}, {spec.max:g}] {spec.unit}"
+            )
+        self._values[name] = value
+        for listener in self._listeners:
+            listener(name, value)
+        return value
+
+    def subscribe(self, listener: Callable[[str, float], None]) -> None:
+        """Call listener(name, value) after every successful set."""
+        self._listeners.append(listener)

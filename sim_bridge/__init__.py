@@ -1,0 +1,1 @@
+"""Physics and world of counterdrone: JSBSim airframes, frames, lockstep clock."""

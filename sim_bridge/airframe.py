@@ -1,0 +1,279 @@
+"""The F450 quadcopter of the jsbsim package, driven by four ESC commands.
+
+The model is loaded from the jsbsim package's own aircraft folder (``aircraft/F450``, DJI E305
+motors with 9450 propellers). The model's FlightControl.xml has its own pilot-input PIDs and
+mixer; they are kept out of the loop:
+
+- the Effectors system (``fcs/cmdEsc*_nd`` -> ``fcs/throttle-pos-norm[i]``) runs before the
+  FlightControl channels within each frame, so a command written to ``fcs/cmdEsc*_nd`` before
+  ``run()`` reaches the motors unchanged in that same frame, and the FCS's own mixer output,
+  written back into ``fcs/cmdEsc*_nd`` afterwards, never does (we rewrite it every frame);
+- the FCS's stability augmentation is disengaged (``fcs/ScasEngage`` = 0) and its pilot inputs
+  held at zero, so its summers compute zero anyway.
+
+``tests/test_airframe.py`` pins both facts. Motor order is PX4's quad X and JSBSim's engine
+order alike: 0 front right (CCW), 1 aft left (CCW), 2 front left (CW), 3 aft right (CW).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+
+import jsbsim
+
+from sim_bridge.frames import (
+    FT_TO_M,
+    LBF_TO_N,
+    M_TO_FT,
+    GeoOrigin,
+    Quat,
+    Vec3,
+    quat_from_euler,
+    wrap_pi,
+)
+
+ESC_PROPERTIES = ("fcs/cmdEscFR_nd", "fcs/cmdEscAL_nd", "fcs/cmdEscFL_nd", "fcs/cmdEscAR_nd")
+MOTOR_NAMES = ("front_right", "aft_left", "front_left", "aft_right")
+REST_CG_HEIGHT_M = 0.1524
+"""Height of the F450's centre of gravity above the ground when it starts on its gear (0.5 ft:
+the gear contact points are 0.1524 m below the CG in Gear.xml)."""
+
+
+@dataclass(frozen=True)
+class AirframeConfig:
+    """How one F450 is simulated."""
+
+    physics_hz: float = 250.0
+    """Physics (and rate-loop) frequency, Hz; at least 250."""
+    origin: GeoOrigin = GeoOrigin()
+    """Geodetic origin of the local NED frame (on the ground)."""
+    start_north_m: float = 0.0
+    """Start position, north of the origin, m."""
+    start_east_m: float = 0.0
+    """Start position, east of the origin, m."""
+    start_alt_m: float = 0.0
+    """Start height of the CG above ground, m; 0 means resting on the gear."""
+    start_yaw_rad: float = 0.0
+    """Start heading, rad from north."""
+    crash_speed_m_s: float = 3.0
+    """Touchdown speed above which ground contact is a crash, m/s."""
+    flip_tilt_deg: float = 100.0
+    """Tilt from upright beyond which the vehicle counts as flipped, deg."""
+
+
+@dataclass(frozen=True, slots=True)
+class AirframeState:
+    """Everything the FDM knows about one drone at one instant, SI units, NED/FRD."""
+
+    time_s: float
+    position_ned_m: Vec3
+    velocity_ned_m_s: Vec3
+    quaternion: Quat
+    euler_rad: Vec3
+    rates_frd_rad_s: Vec3
+    specific_force_frd_m_s2: Vec3
+    motor_commands: tuple[float, float, float, float]
+    motor_rpm: tuple[float, float, float, float]
+    on_ground: bool
+    crashed: str | None
+
+
+@contextmanager
+def quiet_stdio() -> Iterator[None]:
+    """Silence the C++ side of JSBSim: its loader prints straight to file descriptors 1 and 2."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    saved = os.dup(1), os.dup(2)
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, 1)
+        os.dup2(devnull, 2)
+        yield
+    finally:
+        os.dup2(saved[0], 1)
+        os.dup2(saved[1], 2)
+        for fd in (*saved, devnull):
+            os.close(fd)
+
+
+class F450Airframe:
+    """One JSBSim F450 FDM; the only thing it obeys is ``set_motor_commands``."""
+
+    def __init__(self, config: AirframeConfig | None = None) -> None:
+        self.config = cfg = config or AirframeConfig()
+        if cfg.physics_hz < 250.0:
+            raise ValueError(f"physics_hz must be >= 250, got {cfg.physics_hz}")
+        self.dt = 1.0 / cfg.physics_hz
+        with quiet_stdio():
+            fdm = jsbsim.FGFDMExec(jsbsim.get_default_root_dir())
+            fdm.set_debug_level(0)
+            if not fdm.load_model("F450"):
+                raise RuntimeError("jsbsim could not load its F450 model")
+            fdm.set_dt(self.dt)
+            lat, lon, _ = cfg.origin.geodetic_from_ned(cfg.start_north_m, cfg.start_east_m, 0.0)
+            fdm["ic/lat-geod-deg"] = lat
+            fdm["ic/long-gc-deg"] = lon
+            fdm["ic/terrain-elevation-ft"] = cfg.origin.alt_m * M_TO_FT
+            fdm["ic/h-agl-ft"] = max(cfg.start_alt_m, REST_CG_HEIGHT_M) * M_TO_FT
+            fdm["ic/psi-true-rad"] = cfg.start_yaw_rad
+            fdm["ic/u-fps"] = fdm["ic/v-fps"] = fdm["ic/w-fps"] = 0.0
+            # Disengage the model's own stability augmentation and zero its pilot inputs.
+            for prop in ("fcs/ScasEngage", "fcs/throttle-cmd-norm", "fcs/aileron-cmd-norm",
+                         "fcs/elevator-cmd-norm", "fcs/rudder-cmd-norm"):
+                fdm[prop] = 0.0
+            if not fdm.run_ic():
+                raise RuntimeError("jsbsim rejected the F450 initial conditions")
+        self.fdm = fdm
+        self._run = fdm.run
+        pm = fdm.get_property_manager()
+
+        def node(path: str) -> jsbsim.FGPropertyNode:
+            found = pm.get_node(path)
+            if found is None:
+                raise RuntimeError(f"jsbsim F450 model has no property {path!r}")
+            return found
+
+        self._esc = [node(p).set_double_value for p in ESC_PROPERTIES]
+        self._get_p = node("velocities/p-rad_sec").get_double_value
+        self._get_q = node("velocities/q-rad_sec").get_double_value
+        self._get_r = node("velocities/r-rad_sec").get_double_value
+        self._get_phi = node("attitude/phi-rad").get_double_value
+        self._get_theta = node("attitude/theta-rad").get_double_value
+        self._get_psi = node("attitude/psi-rad").get_double_value
+        self._get_lat = node("position/lat-geod-rad").get_double_value
+        self._get_lon = node("position/long-gc-rad").get_double_value
+        self._get_hagl = node("position/h-agl-ft").get_double_value
+        self._get_vn = node("velocities/v-north-fps").get_double_value
+        self._get_ve = node("velocities/v-east-fps").get_double_value
+        self._get_vd = node("velocities/v-down-fps").get_double_value
+        self._get_wow = node("gear/wow").get_double_value
+        self._get_f = [node(f"accelerations/a-pilot-{a}-ft_sec2").get_double_value for a in "xyz"]
+        self._get_rpm = [
+            node(f"propulsion/engine[{i}]/propeller-rpm").get_double_value for i in range(4)
+        ]
+        self._get_thrust = [
+            node(f"propulsion/engine[{i}]/thrust-lbs").get_double_value for i in range(4)
+        ]
+        r_m, r_n = cfg.origin.radii_m()
+        self._lat0 = math.radians(cfg.origin.lat_deg)
+        self._lon0 = math.radians(cfg.origin.lon_deg)
+        self._k_north = r_m
+        self._k_east = r_n * math.cos(self._lat0)
+        self._crash_speed = cfg.crash_speed_m_s
+        self._flip_cos = math.cos(math.radians(cfg.flip_tilt_deg))
+        self.time_s = 0.0
+        self.steps = 0
+        self.motor_commands = (0.0, 0.0, 0.0, 0.0)
+        self.crashed: str | None = None
+        self._was_on_ground = True
+
+    # -- commands ---------------------------------------------------------------------------
+    def set_motor_commands(self, u0: float, u1: float, u2: float, u3: float) -> None:
+        """Set the four ESC commands, each in [0, 1] (motor order in the module docstring)."""
+        if not (0.0 <= u0 <= 1.0 and 0.0 <= u1 <= 1.0 and 0.0 <= u2 <= 1.0
+                and 0.0 <= u3 <= 1.0):  # also false for NaN
+            raise ValueError(f"ESC commands {(u0, u1, u2, u3)!r} outside [0, 1]")
+        self.motor_commands = (u0, u1, u2, u3)
+
+    def step(self) -> None:
+        """Advance the FDM by one physics step with the current ESC commands.
+
+        A crashed airframe stays frozen where it crashed.
+        """
+        if self.crashed is not None:
+            return
+        esc = self._esc
+        u = self.motor_commands
+        esc[0](u[0])
+        esc[1](u[1])
+        esc[2](u[2])
+        esc[3](u[3])
+        self._run()
+        self.steps += 1
+        self.time_s = self.steps * self.dt
+
+    # -- fast readers for the control loops -------------------------------------------------
+    def read_rates(self) -> Vec3:
+        """Body rates (p, q, r) in FRD, rad/s."""
+        return self._get_p(), self._get_q(), self._get_r()
+
+    def read_euler(self) -> Vec3:
+        """(roll, pitch, yaw), rad."""
+        return self._get_phi(), self._get_theta(), self._get_psi()
+
+    def read_position_velocity(self) -> tuple[float, float, float, float, float, float]:
+        """(north, east, down) in m and (vn, ve, vd) in m/s, around the local origin."""
+        return (
+            (self._get_lat() - self._lat0) * self._k_north,
+            (self._get_lon() - self._lon0) * self._k_east,
+            -self._get_hagl() * FT_TO_M,
+            self._get_vn() * FT_TO_M,
+            self._get_ve() * FT_TO_M,
+            self._get_vd() * FT_TO_M,
+        )
+
+    def on_ground(self) -> bool:
+        """True while any gear contact point touches the ground."""
+        return self._get_wow() > 0.5
+
+    def motor_rpm(self) -> tuple[float, float, float, float]:
+        g = self._get_rpm
+        return g[0](), g[1](), g[2](), g[3]()
+
+    def motor_thrust_n(self) -> tuple[float, float, float, float]:
+        g = self._get_thrust
+        return g[0]() * LBF_TO_N, g[1]() * LBF_TO_N, g[2]() * LBF_TO_N, g[3]() * LBF_TO_N
+
+    # -- health -----------------------------------------------------------------------------
+    def check_health(self) -> str | None:
+        """Detect a crash: non-finite state, hard ground impact or flip. Returns the reason.
+
+        Called by the owner at the position-loop rate; once set, ``crashed`` stays set.
+        """
+        if self.crashed is not None:
+            return self.crashed
+        phi = self._get_phi()
+        theta = self._get_theta()
+        vn = self._get_vn()
+        ve = self._get_ve()
+        vd = self._get_vd()
+        # One NaN or inf anywhere in the state reaches these within a step; a sum tests all.
+        total = (phi + theta + self._get_psi() + self._get_p() + self._get_q() + self._get_r()
+                 + self._get_lat() + self._get_lon() + self._get_hagl() + vn + ve + vd)
+        if not math.isfinite(total):
+            self.crashed = "nonfinite_state"
+            return self.crashed
+        on_ground = self._get_wow() > 0.5
+        if on_ground and not self._was_on_ground:
+            speed = FT_TO_M * math.sqrt(vn * vn + ve * ve + vd * vd)
+            if speed > self._crash_speed:
+                self.crashed = f"ground_impact at {speed:.1f} m/s"
+        self._was_on_ground = on_ground
+        if self.crashed is None and math.cos(phi) * math.cos(theta) < self._flip_cos:
+            self.crashed = "flip"
+        return self.crashed
+
+    def state(self) -> AirframeState:
+        """A full snapshot (slower than the fast readers; for telemetry and logs)."""
+        phi, theta, psi = self.read_euler()
+        psi = wrap_pi(psi)
+        n, e, d, vn, ve, vd = self.read_position_velocity()
+        f = self._get_f
+        return AirframeState(
+            time_s=self.time_s,
+            position_ned_m=(n, e, d),
+            velocity_ned_m_s=(vn, ve, vd),
+            quaternion=quat_from_euler(phi, theta, psi),
+            euler_rad=(phi, theta, psi),
+            rates_frd_rad_s=self.read_rates(),
+            specific_force_frd_m_s2=(f[0]() * FT_TO_M, f[1]() * FT_TO_M, f[2]() * FT_TO_M),
+            motor_commands=self.motor_commands,
+            motor_rpm=self.motor_rpm(),
+            on_ground=self.on_ground(),
+            crashed=self.crashed,
+        )
