@@ -17,6 +17,7 @@ order alike: 0 front right (CCW), 1 aft left (CCW), 2 front left (CW), 3 aft rig
 
 from __future__ import annotations
 
+import ctypes
 import math
 import os
 import sys
@@ -83,18 +84,30 @@ class AirframeState:
     crashed: str | None
 
 
+_LIBC = ctypes.CDLL(None)
+
+
 @contextmanager
 def quiet_stdio() -> Iterator[None]:
-    """Silence the C++ side of JSBSim: its loader prints straight to file descriptors 1 and 2."""
+    """Silence JSBSim's loader: its C++ side prints to file descriptors 1 and 2, or, where the
+    host has replaced them (pytest's capture), through Python's sys.stdout/sys.stderr."""
     sys.stdout.flush()
     sys.stderr.flush()
     saved = os.dup(1), os.dup(2)
     devnull = os.open(os.devnull, os.O_WRONLY)
+    py_streams = sys.stdout, sys.stderr
     try:
         os.dup2(devnull, 1)
         os.dup2(devnull, 2)
-        yield
+        with open(os.devnull, "w") as sink:
+            sys.stdout = sys.stderr = sink
+            try:
+                yield
+            finally:
+                sys.stdout, sys.stderr = py_streams
     finally:
+        # C++ iostreams write through C stdio buffers: flush them while still silenced.
+        _LIBC.fflush(None)
         os.dup2(saved[0], 1)
         os.dup2(saved[1], 2)
         for fd in (*saved, devnull):
@@ -171,6 +184,7 @@ class F450Airframe:
         self.motor_commands = (0.0, 0.0, 0.0, 0.0)
         self.crashed: str | None = None
         self._was_on_ground = True
+        self._air_speed = 0.0
 
     # -- commands ---------------------------------------------------------------------------
     def set_motor_commands(self, u0: float, u1: float, u2: float, u3: float) -> None:
@@ -233,7 +247,8 @@ class F450Airframe:
     def check_health(self) -> str | None:
         """Detect a crash: non-finite state, hard ground impact or flip. Returns the reason.
 
-        Called by the owner at the position-loop rate; once set, ``crashed`` stays set.
+        Called by the owner at the position-loop rate (at least 50 Hz: the impact speed is
+        taken over the last two checks); once set, ``crashed`` stays set.
         """
         if self.crashed is not None:
             return self.crashed
@@ -249,10 +264,14 @@ class F450Airframe:
             self.crashed = "nonfinite_state"
             return self.crashed
         on_ground = self._get_wow() > 0.5
+        speed = FT_TO_M * math.sqrt(vn * vn + ve * ve + vd * vd)
         if on_ground and not self._was_on_ground:
-            speed = FT_TO_M * math.sqrt(vn * vn + ve * ve + vd * vd)
-            if speed > self._crash_speed:
-                self.crashed = f"ground_impact at {speed:.1f} m/s"
+            # The stiff gear can reverse the velocity between two checks: the impact speed is
+            # the larger of now and the last airborne check.
+            impact = max(speed, self._air_speed)
+            if impact > self._crash_speed:
+                self.crashed = f"ground_impact at {impact:.1f} m/s"
+        self._air_speed = 0.0 if on_ground else speed
         self._was_on_ground = on_ground
         if self.crashed is None and math.cos(phi) * math.cos(theta) < self._flip_cos:
             self.crashed = "flip"
