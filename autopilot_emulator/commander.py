@@ -233,6 +233,10 @@ class Commander:
         self._say(SEV_INFO, "Armed by external command")
         return Result(ACCEPTED)
 
+    def arming_check(self, now: float) -> str:
+        """Why arming would be refused now ("" when it would pass): SYS_STATUS pre-arm bit."""
+        return self._arming_check(now)
+
     def _arming_check(self, now: float) -> str:
         if not self.landed:
             return "not landed"

@@ -52,6 +52,68 @@ def _cmd_validate_flight(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_bridge(args: argparse.Namespace) -> int:
+    import signal
+
+    from sim_bridge.bridge import DEFAULT_URLS, Bridge, BridgeConfig
+
+    key = None
+    if args.signing_key is not None:
+        try:
+            key = bytes.fromhex(args.signing_key)
+        except ValueError:
+            print("--signing-key: not a hex string", file=sys.stderr)
+            return 2
+        if len(key) != 32:
+            print(f"--signing-key: need 32 bytes (64 hex digits), got {len(key)}",
+                  file=sys.stderr)
+            return 2
+    cfg = BridgeConfig(scenario=args.scenario, speed=args.speed,
+                       urls=tuple(args.mavlink or DEFAULT_URLS), tlog=args.tlog,
+                       signing_key=key, seed=args.seed)
+    bridge = Bridge(cfg)
+    stop = {"flag": False}
+
+    def on_signal(signum: int, frame: object) -> None:
+        stop["flag"] = True
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    try:
+        lines = bridge.open()
+    except (ValueError, OSError) as exc:
+        print(f"bridge: {exc}", file=sys.stderr)
+        bridge.close()
+        return 2
+    print(f"counterdrone bridge: scenario {cfg.scenario}, speed x{cfg.speed:g}, vehicle "
+          f"sysid 1 compid 1{', signed' if key else ''}")
+    for line in lines:
+        print(f"  {line}")
+    if cfg.tlog is not None:
+        print(f"  recording every frame to {cfg.tlog}")
+    print("Ctrl-C stops", flush=True)
+    try:
+        bridge.run(lambda: stop["flag"], args.duration)
+    finally:
+        out = bridge.summary()
+        bridge.close()
+    print(f"bridge stopped at t={out['sim_time_s']:.2f} s; rejected {out['rejected_total']} "
+          f"frames {out['rejected']}", flush=True)
+    emit_json(out, print_it=args.json)
+    return 0
+
+
+def _cmd_replay(args: argparse.Namespace) -> int:
+    from sim_bridge.bridge import replay
+
+    out = replay(args.tlog, args.scenario)
+    if not args.json:
+        for key, value in out.items():
+            print(f"{key:28s} {value}")
+    emit_json(out, print_it=args.json)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="counterdrone",
@@ -66,6 +128,30 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json-out", type=Path, default=None, metavar="FILE",
                    help="also write the JSON figures to FILE")
     p.set_defaults(func=_cmd_validate_flight)
+
+    p = sub.add_parser("bridge", help="run a scenario in real time with its MAVLink endpoint")
+    p.add_argument("--scenario", default="hover", help="scenario name (default: hover)")
+    p.add_argument("--speed", type=float, default=1.0,
+                   help="simulated seconds per wall-clock second (default 1)")
+    p.add_argument("--mavlink", action="append", metavar="URL",
+                   help="udpout:HOST:PORT (send to a listening client) or udpin:HOST:PORT "
+                   "(listen); repeatable; default udpout:127.0.0.1:14540 and :14550")
+    p.add_argument("--tlog", type=Path, default=None, help="write every frame to this .tlog")
+    p.add_argument("--signing-key", default=None, metavar="HEX",
+                   help="32-byte MAVLink 2 signing key (64 hex digits): unsigned frames are "
+                   "rejected")
+    p.add_argument("--duration", type=float, default=None, metavar="S",
+                   help="stop after this much simulated time")
+    p.add_argument("--seed", type=int, default=0, help="simulation seed")
+    p.add_argument("--json", action="store_true", help="print one JSON summary as last line")
+    p.set_defaults(func=_cmd_bridge)
+
+    p = sub.add_parser("replay", help="re-simulate a .tlog's incoming commands in lockstep")
+    p.add_argument("tlog", type=Path, help="the .tlog to replay")
+    p.add_argument("--scenario", default=None,
+                   help="scenario (default: the one the tlog names, else hover)")
+    p.add_argument("--json", action="store_true", help="print one JSON object as last line")
+    p.set_defaults(func=_cmd_replay)
     return parser
 
 

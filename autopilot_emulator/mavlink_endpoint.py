@@ -1,0 +1,915 @@
+"""The MAVLink endpoint of one autopilot: PX4's dialect over an injected transport.
+
+One ``Endpoint`` per vehicle (sysid from MAV_SYS_ID, compid 1). It owns one ``Link`` per
+transport; each link has its own pymavlink codec (sequence numbers, signing), its own stream
+rates (PX4's GCS or onboard profile) and answers on the link a request came in on. Transports
+are injected: ``UdpTransport`` (pymavlink ``mavutil`` udpin/udpout sockets, opened explicitly)
+or ``MemoryLink`` (the same encoded frames through two in-memory queues, for training and
+tests). The endpoint never reads a clock: the stepping code passes the simulation time to
+``poll(now)`` (decode and handle what arrived) and ``send_telemetry(now)`` (the streams due).
+
+Every frame in and out can go to a ``TlogWriter``. Bad input (bad CRC, bad prefix, truncated
+frames, unknown ids, bad signatures, wrong target, NaN or out-of-range fields) never reaches
+the commander as a valid command: it is counted in ``Endpoint.rejected`` and reported in
+rate-limited STATUSTEXT messages.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from collections import deque
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+from pymavlink.dialects.v20 import common as mavlink
+
+from autopilot_emulator.autopilot import Autopilot
+from autopilot_emulator.commander import Commander
+from autopilot_emulator.messages import (
+    ACCEPTED,
+    DENIED,
+    UNSUPPORTED,
+    CommandLong,
+    ManualControl,
+    NavState,
+    PositionTarget,
+    Result,
+)
+from autopilot_emulator.params import INT32, ParameterError
+from autopilot_emulator.tlog import TlogWriter
+from sim_bridge.frames import quat_from_euler, wrap_pi
+
+COMPID = mavlink.MAV_COMP_ID_AUTOPILOT1
+"""Component id of the autopilot (PX4: MAV_COMP_ID_AUTOPILOT1)."""
+
+# PX4 SITL ports [PX4 rcS / px4-rc.mavlink].
+PORT_ONBOARD = 14540
+"""Offboard API (MAVSDK, companion) link: PX4 SITL sends to this port."""
+PORT_GCS = 14550
+"""Ground-station link: PX4 SITL sends to this port."""
+
+HEARTBEAT_HZ = 1.0
+"""HEARTBEAT rate, Hz (fixed in PX4, SET_MESSAGE_INTERVAL cannot change it)."""
+
+# Default stream rates in Hz [PX4 mavlink_main.cpp, configure_streams_to_default, PX4_NOTES].
+GCS_RATES_HZ: dict[str, float] = {
+    "HEARTBEAT": HEARTBEAT_HZ,
+    "SYS_STATUS": 1.0,
+    "EXTENDED_SYS_STATE": 1.0,
+    "ATTITUDE": 15.0,
+    "ATTITUDE_QUATERNION": 10.0,
+    "LOCAL_POSITION_NED": 1.0,
+    "GLOBAL_POSITION_INT": 5.0,
+    "GPS_RAW_INT": 5.0,
+    "HOME_POSITION": 0.5,
+    "VFR_HUD": 4.0,
+    "BATTERY_STATUS": 0.5,
+}
+ONBOARD_RATES_HZ: dict[str, float] = {
+    "HEARTBEAT": HEARTBEAT_HZ,
+    "SYS_STATUS": 5.0,
+    "EXTENDED_SYS_STATE": 5.0,
+    "ATTITUDE": 100.0,
+    "ATTITUDE_QUATERNION": 50.0,
+    "LOCAL_POSITION_NED": 30.0,
+    "GLOBAL_POSITION_INT": 50.0,
+    "GPS_RAW_INT": 5.0,
+    "HOME_POSITION": 0.5,
+    "VFR_HUD": 10.0,
+    "BATTERY_STATUS": 0.5,
+}
+QUIET_RATES_HZ: dict[str, float] = {"HEARTBEAT": HEARTBEAT_HZ}
+"""Training links: only the heartbeat streams; the client asks for what it needs."""
+PROFILES: dict[str, dict[str, float]] = {
+    "gcs": GCS_RATES_HZ, "onboard": ONBOARD_RATES_HZ, "quiet": QUIET_RATES_HZ}
+
+# The battery is not modelled: a full 4S pack is reported (QGC and MAVSDK expect the stream).
+BATTERY_CELLS = 4
+BATTERY_CELL_MV = 4050
+"""Reported cell voltage, mV (a 4S LiPo near full)."""
+
+# Simulated GNSS quality reported in GPS_RAW_INT (truth navigation, a good 3D fix).
+GPS_FIX_TYPE = mavlink.GPS_FIX_TYPE_3D_FIX
+GPS_EPH_CM = 80
+"""Horizontal dilution x 100 reported (HDOP 0.8)."""
+GPS_EPV_CM = 120
+GPS_SATELLITES = 12
+
+FLIGHT_SW_VERSION = (1 << 24) | (15 << 16) | (0 << 8) | 0xFF
+"""AUTOPILOT_VERSION.flight_sw_version: PX4 v1.15.0 release (type byte 255 = official)."""
+CAPABILITIES = (
+    mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT
+    | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
+    | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_INT
+    | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+    | mavlink.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
+    | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
+    | mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+)
+"""AUTOPILOT_VERSION.capabilities (the subset PX4 announces that this emulator serves)."""
+
+STATUSTEXT_MAX_PER_S = 10
+"""STATUSTEXT messages sent per second at most; the rest are counted and summarised."""
+REJECT_REPORT_PERIOD_S = 1.0
+"""Bad-input summaries (STATUSTEXT) go out at most this often."""
+MAX_CHUNKS_PER_POLL = 256
+"""Datagrams read per link per poll at most, so a flood cannot stall the simulation."""
+
+# SYS_STATUS sensor bits reported present, enabled and (unless failing) healthy.
+_S = mavlink
+SENSORS = (
+    _S.MAV_SYS_STATUS_SENSOR_3D_GYRO | _S.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+    | _S.MAV_SYS_STATUS_SENSOR_3D_MAG | _S.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
+    | _S.MAV_SYS_STATUS_SENSOR_GPS | _S.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL
+    | _S.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION | _S.MAV_SYS_STATUS_SENSOR_YAW_POSITION
+    | _S.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL | _S.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL
+    | _S.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS | _S.MAV_SYS_STATUS_AHRS
+    | _S.MAV_SYS_STATUS_SENSOR_BATTERY | _S.MAV_SYS_STATUS_PREARM_CHECK
+)
+
+_STREAM_IDS = {
+    "HEARTBEAT": mavlink.MAVLINK_MSG_ID_HEARTBEAT,
+    "SYS_STATUS": mavlink.MAVLINK_MSG_ID_SYS_STATUS,
+    "EXTENDED_SYS_STATE": mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE,
+    "ATTITUDE": mavlink.MAVLINK_MSG_ID_ATTITUDE,
+    "ATTITUDE_QUATERNION": mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION,
+    "LOCAL_POSITION_NED": mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
+    "GLOBAL_POSITION_INT": mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
+    "GPS_RAW_INT": mavlink.MAVLINK_MSG_ID_GPS_RAW_INT,
+    "HOME_POSITION": mavlink.MAVLINK_MSG_ID_HOME_POSITION,
+    "VFR_HUD": mavlink.MAVLINK_MSG_ID_VFR_HUD,
+    "BATTERY_STATUS": mavlink.MAVLINK_MSG_ID_BATTERY_STATUS,
+}
+_STREAM_NAMES = {v: k for k, v in _STREAM_IDS.items()}
+
+_CMD_SET_MESSAGE_INTERVAL = mavlink.MAV_CMD_SET_MESSAGE_INTERVAL
+_CMD_REQUEST_MESSAGE = mavlink.MAV_CMD_REQUEST_MESSAGE
+_CMD_REQUEST_CAPS = mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES
+_CMD_GET_HOME = mavlink.MAV_CMD_GET_HOME_POSITION
+
+
+# -- transports -----------------------------------------------------------------------------
+class Transport(Protocol):
+    """Moves encoded MAVLink bytes; one ``read`` returns one datagram (b"" when none)."""
+
+    def read(self) -> bytes: ...
+    def write(self, data: bytes) -> None: ...
+    def close(self) -> None: ...
+
+
+class MemoryEnd:
+    """One end of a ``MemoryLink``: writes go to the peer's inbox."""
+
+    def __init__(self) -> None:
+        self.inbox: deque[bytes] = deque()
+        self.peer: MemoryEnd | None = None
+        self.closed = False
+
+    def read(self) -> bytes:
+        inbox = self.inbox
+        return inbox.popleft() if inbox else b""
+
+    def write(self, data: bytes) -> None:
+        peer = self.peer
+        if peer is not None and not peer.closed:
+            peer.inbox.append(bytes(data))
+
+    def close(self) -> None:
+        self.closed = True
+
+
+class MemoryLink:
+    """An in-process link: ``vehicle`` is the endpoint's transport, ``client`` the other end.
+
+    Each ``write`` is one datagram of encoded MAVLink frames, exactly what UDP would carry.
+    """
+
+    def __init__(self) -> None:
+        self.vehicle = MemoryEnd()
+        self.client = MemoryEnd()
+        self.vehicle.peer = self.client
+        self.client.peer = self.vehicle
+
+
+class UdpTransport:
+    """pymavlink's UDP socket (``udpin:HOST:PORT`` listens, ``udpout:HOST:PORT`` sends).
+
+    The socket is created by ``open()``, never by the constructor. Socket errors on write
+    (nobody listening yet on a udpout port) are dropped like PX4 drops them; errors on read
+    are counted in ``errors``.
+    """
+
+    def __init__(self, url: str) -> None:
+        kind, _, address = url.partition(":")
+        if kind not in ("udpin", "udpout") or address.count(":") != 1:
+            raise ValueError(f"MAVLink URL {url!r}: expected udpin:HOST:PORT or udpout:HOST:PORT")
+        host, port = address.split(":")
+        if not port.isdigit() or not 0 < int(port) < 65536:
+            raise ValueError(f"MAVLink URL {url!r}: bad port {port!r}")
+        self.url = url
+        self.host = host
+        self.port = int(port)
+        self.listen = kind == "udpin"
+        self.errors = 0
+        self._conn: Any = None
+
+    def open(self) -> None:
+        from pymavlink import mavutil
+
+        self._conn = mavutil.mavudp(f"{self.host}:{self.port}", input=self.listen)
+
+    @property
+    def bound_port(self) -> int:
+        """The local port of the socket (after open; useful with udpin port 0)."""
+        return int(self._conn.port.getsockname()[1])
+
+    def read(self) -> bytes:
+        try:
+            data = self._conn.recv()
+        except OSError:
+            self.errors += 1
+            return b""
+        return bytes(data) if data else b""
+
+    def write(self, data: bytes) -> None:
+        self._conn.write(data)
+
+    def close(self) -> None:
+        if self._conn is not None:
+            self._conn.close()
+            self._conn = None
+
+
+def profile_for_url(url: str) -> str:
+    """PX4's link mode for a URL: the 14540 link is "onboard", everything else "gcs"."""
+    return "onboard" if url.rsplit(":", 1)[-1] == str(PORT_ONBOARD) else "gcs"
+
+
+# -- what the endpoint reads of its vehicle -------------------------------------------------
+class StateSource(Protocol):
+    """The navigation truth telemetry is built from (an F450Airframe provides it)."""
+
+    def read_rates(self) -> tuple[float, float, float]: ...
+    def read_euler(self) -> tuple[float, float, float]: ...
+    def read_position_velocity(self) -> tuple[float, float, float, float, float, float]: ...
+
+
+# -- per-link state ----------------------------------------------------------------------------
+class _Sink:
+    """The file object pymavlink's ``MAVLink.send`` writes to: transport + tlog."""
+
+    def __init__(self, link: Link) -> None:
+        self.link = link
+
+    def write(self, buf: bytes) -> None:
+        link = self.link
+        link.transport.write(buf)
+        if link.tlog is not None:
+            link.tlog.record(link.now, buf)
+
+
+@dataclass
+class LinkStats:
+    received: int = 0
+    sent: int = 0
+
+
+class Link:
+    """One transport of an endpoint: codec, stream schedule, statistics."""
+
+    def __init__(self, transport: Transport, sysid: int, profile: str = "gcs",
+                 tlog: TlogWriter | None = None, name: str = "") -> None:
+        if profile not in PROFILES:
+            raise ValueError(f"link profile {profile!r}: expected one of {sorted(PROFILES)}")
+        self.transport = transport
+        self.profile = profile
+        self.name = name or profile
+        self.tlog = tlog
+        self.now = 0.0
+        self.codec = mavlink.MAVLink(_Sink(self), srcSystem=sysid, srcComponent=COMPID)
+        self.codec.robust_parsing = True
+        self.defaults_us = {k: _interval_us(hz) for k, hz in PROFILES[profile].items()}
+        self.interval_us: dict[str, int] = dict(self.defaults_us)
+        self.next_due_us: dict[str, int] = {k: 0 for k in _STREAM_IDS}
+        self.stats = LinkStats()
+        self.gcs_sysids: set[int] = set()
+
+    def set_interval(self, name: str, interval_us: int, now_us: int) -> None:
+        self.interval_us[name] = interval_us
+        self.next_due_us[name] = now_us
+
+    def reset_parser(self) -> None:
+        """Drop a partial frame left at the end of a datagram (a truncated frame)."""
+        codec = self.codec
+        codec.buf = bytearray()
+        codec.buf_index = 0
+        codec.expected_length = mavlink.HEADER_LEN_V1 + 2
+
+
+def _interval_us(hz: float) -> int:
+    """Stream interval in microseconds; -1 for a stream that is off."""
+    return int(round(1e6 / hz)) if hz > 0 else -1
+
+
+@dataclass
+class RejectCounters:
+    """Bad input by cause; ``total`` is their sum."""
+
+    counts: dict[str, int] = field(default_factory=dict)
+    total: int = 0
+    reported_total: int = 0
+
+    def add(self, cause: str, n: int = 1) -> None:
+        self.counts[cause] = self.counts.get(cause, 0) + n
+        self.total += n
+
+
+def _bad_data_cause(reason: str) -> str:
+    r = reason.lower()
+    if "crc" in r:
+        return "bad_crc"
+    if "prefix" in r:
+        return "bad_prefix"
+    if "signature" in r:
+        return "bad_signature"
+    if "length" in r:
+        return "bad_length"
+    return "malformed"
+
+
+# -- the endpoint -------------------------------------------------------------------------------
+class Endpoint:
+    """PX4-style MAVLink endpoint of one autopilot; sysid from MAV_SYS_ID, compid 1."""
+
+    def __init__(self, autopilot: Autopilot, state: StateSource,
+                 tlog: TlogWriter | None = None) -> None:
+        self.autopilot = autopilot
+        self.commander: Commander = autopilot.commander
+        self.params = autopilot.params
+        self.state = state
+        self.sysid = int(self.params["MAV_SYS_ID"])
+        self.tlog = tlog
+        self.links: list[Link] = []
+        self.rejected = RejectCounters()
+        self.acks: dict[str, int] = {}
+        self.handled: dict[str, int] = {}
+        self.signing_key: bytes | None = None
+        self._statustext: deque[tuple[int, str]] = deque()
+        self._st_window_start = -math.inf
+        self._st_sent_in_window = 0
+        self._st_suppressed = 0
+        self._last_reject_report = -math.inf
+        self._param_names = self.params.names()
+        self._param_index = {n: i for i, n in enumerate(self._param_names)}
+        self._next_due_any_us = 0
+        self._now = 0.0
+        self._handlers: dict[int, Callable[[Link, Any], None]] = {
+            mavlink.MAVLINK_MSG_ID_HEARTBEAT: self._on_heartbeat,
+            mavlink.MAVLINK_MSG_ID_COMMAND_LONG: self._on_command_long,
+            mavlink.MAVLINK_MSG_ID_COMMAND_INT: self._on_command_int,
+            mavlink.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED: self._on_position_target,
+            mavlink.MAVLINK_MSG_ID_MANUAL_CONTROL: self._on_manual_control,
+            mavlink.MAVLINK_MSG_ID_PARAM_REQUEST_LIST: self._on_param_request_list,
+            mavlink.MAVLINK_MSG_ID_PARAM_REQUEST_READ: self._on_param_request_read,
+            mavlink.MAVLINK_MSG_ID_PARAM_SET: self._on_param_set,
+            mavlink.MAVLINK_MSG_ID_MISSION_REQUEST_LIST: self._on_mission_request_list,
+            mavlink.MAVLINK_MSG_ID_MISSION_COUNT: self._on_mission_count,
+            mavlink.MAVLINK_MSG_ID_MISSION_CLEAR_ALL: self._on_mission_clear_all,
+            mavlink.MAVLINK_MSG_ID_TIMESYNC: self._on_timesync,
+        }
+
+    # -- links ----------------------------------------------------------------------------
+    def add_link(self, transport: Transport, profile: str = "gcs", name: str = "") -> Link:
+        """Serve MAVLink on an (already open) transport with PX4's ``profile`` stream rates."""
+        link = Link(transport, self.sysid, profile, self.tlog, name)
+        if self.signing_key is not None:
+            self._sign(link)
+        self.links.append(link)
+        return link
+
+    def enable_signing(self, key: bytes, initial_timestamp: int = 0) -> None:
+        """MAVLink 2 signing on every link: sign outgoing frames, reject unsigned ones.
+
+        ``initial_timestamp`` is in signing units (10 us since 2015-01-01); the caller owns
+        the clock (the real-time bridge passes the wall clock, lockstep code 0).
+        """
+        if len(key) != 32:
+            raise ValueError(f"signing key must be 32 bytes, got {len(key)}")
+        self.signing_key = key
+        self._signing_timestamp = initial_timestamp
+        for link in self.links:
+            self._sign(link)
+
+    def _sign(self, link: Link) -> None:
+        s = link.codec.signing
+        s.secret_key = self.signing_key
+        s.sign_outgoing = True
+        s.timestamp = self._signing_timestamp
+        s.allow_unsigned_callback = None
+
+    def close(self) -> None:
+        for link in self.links:
+            link.transport.close()
+
+    # -- input ----------------------------------------------------------------------------
+    def poll(self, now: float) -> int:
+        """Read, decode and handle everything that arrived on every link; returns the count
+        of messages handled."""
+        self._now = now
+        handled = 0
+        for link in self.links:
+            link.now = now
+            read = link.transport.read
+            for _ in range(MAX_CHUNKS_PER_POLL):
+                data = read()
+                if not data:
+                    break
+                handled += self._receive(link, data, now)
+        self._drain_statustext(now)
+        return handled
+
+    def _receive(self, link: Link, data: bytes, now: float) -> int:
+        codec = link.codec
+        try:
+            msgs = codec.parse_buffer(data)
+        except Exception as exc:  # noqa: BLE001 - a parser bug must not stop the vehicle
+            self.rejected.add("parser_error")
+            link.reset_parser()
+            self._say(mavlink.MAV_SEVERITY_WARNING, f"MAVLink parser error: {exc}"[:50])
+            return 0
+        if codec.buf_len() > 0:
+            self.rejected.add("truncated")
+            link.reset_parser()
+        if not msgs:
+            return 0
+        n = 0
+        tlog = self.tlog
+        for msg in msgs:
+            mid = msg.get_msgId()
+            if mid == mavlink.MAVLINK_MSG_ID_BAD_DATA:
+                self.rejected.add(_bad_data_cause(str(msg.reason)))
+                continue
+            if mid == mavlink.MAVLINK_MSG_ID_UNKNOWN:  # not in the dialect: CRC unverifiable
+                self.rejected.add("unknown_id")
+                continue
+            link.stats.received += 1
+            if tlog is not None:
+                tlog.record(now, msg.get_msgbuf())
+            handler = self._handlers.get(mid)
+            if handler is None:
+                continue  # a known message PX4 does not act on either (e.g. RADIO_STATUS)
+            try:
+                handler(link, msg)
+            except Exception as exc:  # noqa: BLE001 - never let one message crash the link
+                self.rejected.add("handler_error")
+                self._say(mavlink.MAV_SEVERITY_ERROR,
+                          f"{msg.get_type()} not handled: {exc}"[:50])
+                continue
+            name = msg.get_type()
+            self.handled[name] = self.handled.get(name, 0) + 1
+            n += 1
+        return n
+
+    def _for_us(self, target_system: int, target_component: int | None = None) -> bool:
+        """PX4's addressing: sysid 0 (broadcast) or ours; compid 0 or ours."""
+        if target_system not in (0, self.sysid):
+            self.rejected.add("wrong_target")
+            return False
+        if target_component is not None and target_component not in (0, COMPID):
+            self.rejected.add("wrong_target")
+            return False
+        return True
+
+    def _on_heartbeat(self, link: Link, msg: Any) -> None:
+        if msg.type == mavlink.MAV_TYPE_GCS and msg.get_srcSystem() not in link.gcs_sysids:
+            link.gcs_sysids.add(msg.get_srcSystem())
+            self._say(mavlink.MAV_SEVERITY_INFO,
+                      f"GCS {msg.get_srcSystem()} connected on {link.name} link")
+
+    # -- commands ----------------------------------------------------------------------------
+    def _on_command_long(self, link: Link, msg: Any) -> None:
+        if not self._for_us(msg.target_system, msg.target_component):
+            return
+        params = (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6,
+                  msg.param7)
+        cmd = CommandLong(msg.command, params, msg.get_srcSystem(), msg.get_srcComponent(),
+                          msg.confirmation)
+        self._command(link, cmd)
+
+    def _on_command_int(self, link: Link, msg: Any) -> None:
+        if not self._for_us(msg.target_system, msg.target_component):
+            return
+        params = (msg.param1, msg.param2, msg.param3, msg.param4, float(msg.x), float(msg.y),
+                  msg.z)
+        cmd = CommandLong(msg.command, params, msg.get_srcSystem(), msg.get_srcComponent())
+        self._command(link, cmd)
+
+    def _command(self, link: Link, cmd: CommandLong) -> None:
+        now = self._now
+        c = cmd.command
+        if c == _CMD_SET_MESSAGE_INTERVAL:
+            res = self._set_message_interval(link, cmd.params[0], cmd.params[1], now)
+        elif c == _CMD_REQUEST_MESSAGE:
+            res = self._request_message(link, cmd.params[0], cmd.params[1], now)
+        elif c == _CMD_REQUEST_CAPS:
+            res = self._request_message(link, mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION, 0, now)
+        elif c == _CMD_GET_HOME:
+            res = self._request_message(link, mavlink.MAVLINK_MSG_ID_HOME_POSITION, 0, now)
+        else:
+            res = self.commander.handle_command(cmd, now)
+        self._ack(link, cmd, res)
+
+    def _ack(self, link: Link, cmd: CommandLong, res: Result) -> None:
+        name = mavlink.enums["MAV_RESULT"][res.result].name
+        self.acks[name] = self.acks.get(name, 0) + 1
+        link.codec.send(link.codec.command_ack_encode(
+            cmd.command, res.result, 0, 0, cmd.source_system, cmd.source_component))
+        link.stats.sent += 1
+
+    def _reject(self, result: int, reason: str) -> Result:
+        self._say(mavlink.MAV_SEVERITY_WARNING, reason)
+        self.rejected.add("bad_command")
+        return Result(result, reason)
+
+    def _set_message_interval(self, link: Link, msg_id: float, interval: float,
+                              now: float) -> Result:
+        if not (math.isfinite(msg_id) and math.isfinite(interval)):
+            return self._reject(DENIED, "SET_MESSAGE_INTERVAL: NaN parameter")
+        name = _STREAM_NAMES.get(int(msg_id))
+        if name is None:
+            return self._reject(UNSUPPORTED, f"SET_MESSAGE_INTERVAL: msg {int(msg_id)} "
+                                "is not a stream")
+        if name == "HEARTBEAT":
+            return self._reject(DENIED, "SET_MESSAGE_INTERVAL: HEARTBEAT rate is fixed")
+        if interval == 0:
+            us = link.defaults_us.get(name, -1)
+        elif interval < 0:
+            us = -1
+        else:
+            us = max(int(interval), 1000)  # at most 1 kHz
+        link.set_interval(name, us, _us(now))
+        self._next_due_any_us = 0
+        return Result(ACCEPTED)
+
+    def _request_message(self, link: Link, msg_id: float, param2: float, now: float) -> Result:
+        if not math.isfinite(msg_id):
+            return self._reject(DENIED, "REQUEST_MESSAGE: message id is NaN")
+        mid = int(msg_id)
+        if mid == mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
+            self._send(link, self._autopilot_version(link))
+            return Result(ACCEPTED)
+        if mid == mavlink.MAVLINK_MSG_ID_PARAM_VALUE:
+            if not math.isfinite(param2) or not 0 <= int(param2) < len(self._param_names):
+                return self._reject(DENIED, f"REQUEST_MESSAGE: no parameter {param2}")
+            self._send_param(link, self._param_names[int(param2)])
+            return Result(ACCEPTED)
+        name = _STREAM_NAMES.get(mid)
+        if name is None:
+            return self._reject(UNSUPPORTED, f"REQUEST_MESSAGE: msg {mid} not available")
+        msg = self._build(link, name, now)
+        if msg is None:
+            return self._reject(DENIED, f"REQUEST_MESSAGE: {name} not available yet")
+        self._send(link, msg)
+        return Result(ACCEPTED)
+
+    # -- setpoints -----------------------------------------------------------------------------
+    def _on_position_target(self, link: Link, msg: Any) -> None:
+        if not self._for_us(msg.target_system, msg.target_component):
+            return
+        sp = PositionTarget(msg.coordinate_frame, msg.type_mask, msg.x, msg.y, msg.z,
+                            msg.vx, msg.vy, msg.vz, msg.afx, msg.afy, msg.afz, msg.yaw,
+                            msg.yaw_rate)
+        if not self.commander.set_position_target(sp, self._now).accepted:
+            self.rejected.add("bad_setpoint")
+
+    def _on_manual_control(self, link: Link, msg: Any) -> None:
+        if not self._for_us(msg.target):
+            return
+        mc = ManualControl(msg.x, msg.y, msg.z, msg.r, msg.buttons)
+        if not self.commander.set_manual_control(mc, self._now).accepted:
+            self.rejected.add("bad_manual_control")
+
+    # -- parameters ------------------------------------------------------------------------------
+    def _param_value(self, name: str) -> tuple[float, int]:
+        value = self.params[name]
+        if self.params.spec(name).kind == INT32:
+            return _int_bits_to_float(int(value)), mavlink.MAV_PARAM_TYPE_INT32
+        return value, mavlink.MAV_PARAM_TYPE_REAL32
+
+    def _send_param(self, link: Link, name: str) -> None:
+        value, ptype = self._param_value(name)
+        self._send(link, link.codec.param_value_encode(
+            name.encode(), value, ptype, len(self._param_names), self._param_index[name]))
+
+    def _on_param_request_list(self, link: Link, msg: Any) -> None:
+        if not self._for_us(msg.target_system, msg.target_component):
+            return
+        for name in self._param_names:
+            self._send_param(link, name)
+
+    def _on_param_request_read(self, link: Link, msg: Any) -> None:
+        if not self._for_us(msg.target_system, msg.target_component):
+            return
+        name = _param_id(msg.param_id)
+        if msg.param_index >= 0:
+            if msg.param_index >= len(self._param_names):
+                self._reject(DENIED, f"PARAM_REQUEST_READ: no index {msg.param_index}")
+                return
+            name = self._param_names[msg.param_index]
+        if name not in self._param_index:
+            self._reject(DENIED, f"PARAM_REQUEST_READ: unknown {name!r}"[:50])
+            return
+        self._send_param(link, name)
+
+    def _on_param_set(self, link: Link, msg: Any) -> None:
+        if not self._for_us(msg.target_system, msg.target_component):
+            return
+        name = _param_id(msg.param_id)
+        if name not in self._param_index:
+            self._reject(DENIED, f"PARAM_SET: unknown {name!r}"[:50])
+            return
+        value = float(msg.param_value)
+        if self.params.spec(name).kind == INT32 and msg.param_type in _INT_TYPES:
+            value = float(_float_bits_to_int(value))
+        try:
+            self.params.set(name, value)
+        except ParameterError as exc:
+            self._reject(DENIED, f"PARAM_SET {exc}"[:50])
+        self._send_param(link, name)  # PX4 answers with the value now in force
+
+    # -- mission, time ----------------------------------------------------------------------------
+    def _on_mission_request_list(self, link: Link, msg: Any) -> None:
+        if not self._for_us(msg.target_system, msg.target_component):
+            return
+        self._send(link, link.codec.mission_count_encode(
+            msg.get_srcSystem(), msg.get_srcComponent(), 0, msg.mission_type))
+
+    def _on_mission_count(self, link: Link, msg: Any) -> None:
+        if not self._for_us(msg.target_system, msg.target_component):
+            return
+        result = (mavlink.MAV_MISSION_ACCEPTED if msg.count == 0
+                  else mavlink.MAV_MISSION_UNSUPPORTED)
+        if msg.count:
+            self._say(mavlink.MAV_SEVERITY_WARNING, "Mission upload not supported")
+        self._send(link, link.codec.mission_ack_encode(
+            msg.get_srcSystem(), msg.get_srcComponent(), result, msg.mission_type))
+
+    def _on_mission_clear_all(self, link: Link, msg: Any) -> None:
+        if not self._for_us(msg.target_system, msg.target_component):
+            return
+        self._send(link, link.codec.mission_ack_encode(
+            msg.get_srcSystem(), msg.get_srcComponent(), mavlink.MAV_MISSION_ACCEPTED,
+            msg.mission_type))
+
+    def _on_timesync(self, link: Link, msg: Any) -> None:
+        if msg.tc1 == 0:  # a request: answer with our (simulated) time in ns
+            self._send(link, link.codec.timesync_encode(int(round(self._now * 1e9)), msg.ts1))
+
+    # -- output ---------------------------------------------------------------------------------
+    def _send(self, link: Link, msg: Any) -> None:
+        link.codec.send(msg)
+        link.stats.sent += 1
+
+    def _say(self, severity: int, text: str) -> None:
+        self._statustext.append((severity, text))
+
+    def announce(self, text: str, severity: int = mavlink.MAV_SEVERITY_INFO) -> None:
+        """Queue a STATUSTEXT (sent on every link at the next poll or telemetry call)."""
+        self._say(severity, text)
+
+    def _drain_statustext(self, now: float) -> None:
+        """Commander and endpoint STATUSTEXT out on every link, at most STATUSTEXT_MAX_PER_S."""
+        pending = self.commander.statustext
+        if pending:
+            self._statustext.extend(pending)
+            pending.clear()
+        rej = self.rejected
+        if rej.total != rej.reported_total and now - self._last_reject_report \
+                >= REJECT_REPORT_PERIOD_S:
+            self._last_reject_report = now
+            new = rej.total - rej.reported_total
+            rej.reported_total = rej.total
+            worst = max(rej.counts.items(), key=lambda kv: kv[1])
+            self._statustext.append((mavlink.MAV_SEVERITY_WARNING,
+                                     f"Rejected {new} msgs ({rej.total} total, most {worst[0]})"))
+        if not self._statustext:
+            return
+        if now - self._st_window_start >= 1.0:
+            self._st_window_start = now
+            self._st_sent_in_window = 0
+            if self._st_suppressed:
+                self._statustext.appendleft(
+                    (mavlink.MAV_SEVERITY_WARNING, f"{self._st_suppressed} statustexts dropped"))
+                self._st_suppressed = 0
+        while self._statustext:
+            severity, text = self._statustext.popleft()
+            if self._st_sent_in_window >= STATUSTEXT_MAX_PER_S:
+                self._st_suppressed += 1
+                continue
+            self._st_sent_in_window += 1
+            for link in self.links:
+                link.now = now
+                self._send(link, link.codec.statustext_encode(
+                    severity, text.encode("utf-8", "replace")[:50]))
+
+    def send_telemetry(self, now: float) -> None:
+        """Send every stream that is due at simulated time ``now`` on every link."""
+        now_us = _us(now)
+        if now_us < self._next_due_any_us:
+            return
+        self._drain_statustext(now)
+        next_any = 1 << 62
+        for link in self.links:
+            link.now = now
+            due = link.next_due_us
+            for name, interval in link.interval_us.items():
+                if interval < 0:
+                    continue
+                t = due[name]
+                if now_us >= t:
+                    msg = self._build(link, name, now)
+                    if msg is not None:
+                        self._send(link, msg)
+                    t += interval
+                    if t <= now_us:
+                        t = now_us + interval
+                    due[name] = t
+                if t < next_any:
+                    next_any = t
+        self._next_due_any_us = next_any
+
+    def send_now(self, names: Iterable[str], now: float, link: Link | None = None) -> None:
+        """Send the named streams once, now (a training client's snapshot)."""
+        for lk in [link] if link is not None else self.links:
+            lk.now = now
+            for name in names:
+                msg = self._build(lk, name, now)
+                if msg is not None:
+                    self._send(lk, msg)
+
+    # -- message builders ------------------------------------------------------------------------
+    def _build(self, link: Link, name: str, now: float) -> Any:
+        return _BUILDERS[name](self, link.codec, now)
+
+    def heartbeat_fields(self) -> tuple[int, int, int]:
+        """(base_mode, custom_mode, system_status) as PX4 reports them."""
+        cmd = self.commander
+        state = cmd.nav_state
+        base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+        if cmd.armed:
+            base |= mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+        if state.is_manual:
+            base |= mavlink.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED
+            if state is not NavState.MANUAL:
+                base |= mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED
+        elif state.is_auto or state is NavState.OFFBOARD:
+            base |= (mavlink.MAV_MODE_FLAG_AUTO_ENABLED | mavlink.MAV_MODE_FLAG_GUIDED_ENABLED
+                     | mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED)
+        if cmd.crashed is not None:
+            status = mavlink.MAV_STATE_EMERGENCY
+        elif cmd.failsafe is not None and cmd.armed:
+            status = mavlink.MAV_STATE_CRITICAL
+        elif cmd.armed:
+            status = mavlink.MAV_STATE_ACTIVE
+        else:
+            status = mavlink.MAV_STATE_STANDBY
+        return base, state.custom_mode, status
+
+    def _heartbeat(self, codec: Any, now: float) -> Any:
+        base, custom, status = self.heartbeat_fields()
+        return codec.heartbeat_encode(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4,
+                                      base, custom, status)
+
+    def _sys_status(self, codec: Any, now: float) -> Any:
+        cmd = self.commander
+        health = SENSORS
+        if cmd.crashed is not None:
+            health = 0
+        elif cmd.arming_check(now):
+            health &= ~mavlink.MAV_SYS_STATUS_PREARM_CHECK
+        mv = BATTERY_CELLS * BATTERY_CELL_MV
+        return codec.sys_status_encode(SENSORS, SENSORS, health, 0, mv, -1, 100, 0, 0, 0, 0, 0,
+                                       0)
+
+    def _extended_sys_state(self, codec: Any, now: float) -> Any:
+        return codec.extended_sys_state_encode(mavlink.MAV_VTOL_STATE_UNDEFINED,
+                                               int(self.commander.landed_state))
+
+    def _attitude(self, codec: Any, now: float) -> Any:
+        roll, pitch, yaw = self.state.read_euler()
+        p, q, r = self.state.read_rates()
+        return codec.attitude_encode(_ms(now), roll, pitch, wrap_pi(yaw), p, q, r)
+
+    def _attitude_quaternion(self, codec: Any, now: float) -> Any:
+        roll, pitch, yaw = self.state.read_euler()
+        p, q, r = self.state.read_rates()
+        w, x, y, z = quat_from_euler(roll, pitch, wrap_pi(yaw))
+        return codec.attitude_quaternion_encode(_ms(now), w, x, y, z, p, q, r)
+
+    def _local_position_ned(self, codec: Any, now: float) -> Any:
+        n, e, d, vn, ve, vd = self.state.read_position_velocity()
+        return codec.local_position_ned_encode(_ms(now), n, e, d, vn, ve, vd)
+
+    def _geo(self, n: float, e: float, d: float) -> tuple[int, int, int]:
+        lat, lon, alt = self.commander.origin.geodetic_from_ned(n, e, d)
+        return int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000.0))
+
+    def _home_down(self) -> float:
+        home = self.commander.home
+        return home.down_m if home is not None else 0.0
+
+    def _global_position_int(self, codec: Any, now: float) -> Any:
+        n, e, d, vn, ve, vd = self.state.read_position_velocity()
+        lat, lon, alt = self._geo(n, e, d)
+        rel = int(round((self._home_down() - d) * 1000.0))
+        hdg = int(round(math.degrees(self.state.read_euler()[2]) * 100.0)) % 36000
+        return codec.global_position_int_encode(
+            _ms(now), lat, lon, alt, rel, _i16(vn * 100.0), _i16(ve * 100.0), _i16(vd * 100.0),
+            hdg)
+
+    def _gps_raw_int(self, codec: Any, now: float) -> Any:
+        n, e, d, vn, ve, vd = self.state.read_position_velocity()
+        lat, lon, alt = self._geo(n, e, d)
+        vel = min(int(round(math.hypot(vn, ve) * 100.0)), 65534)
+        cog = int(round(math.degrees(math.atan2(ve, vn)) * 100.0)) % 36000 if vel > 10 else 65535
+        return codec.gps_raw_int_encode(_us(now), GPS_FIX_TYPE, lat, lon, alt, GPS_EPH_CM,
+                                        GPS_EPV_CM, vel, cog, GPS_SATELLITES)
+
+    def _home_position(self, codec: Any, now: float) -> Any:
+        home = self.commander.home
+        if home is None:
+            # PX4 sets home on the ground before arming; here it is where the vehicle stands.
+            n, e, d = self.state.read_position_velocity()[:3]
+            yaw = wrap_pi(self.state.read_euler()[2])
+        else:
+            n, e, d, yaw = home.north_m, home.east_m, home.down_m, home.yaw_rad
+        lat, lon, alt = self._geo(n, e, d)
+        q = quat_from_euler(0.0, 0.0, yaw)
+        return codec.home_position_encode(lat, lon, alt, n, e, d, q, 0.0, 0.0, 0.0, _us(now))
+
+    def _vfr_hud(self, codec: Any, now: float) -> Any:
+        n, e, d, vn, ve, vd = self.state.read_position_velocity()
+        ground = math.hypot(vn, ve)
+        heading = int(round(math.degrees(self.state.read_euler()[2]))) % 360
+        alt = self.commander.origin.alt_m - d
+        throttle = int(round(min(max(self.autopilot.thrust, 0.0), 1.0) * 100.0))
+        return codec.vfr_hud_encode(ground, ground, heading, throttle, alt, -vd)
+
+    def _battery_status(self, codec: Any, now: float) -> Any:
+        cells = [BATTERY_CELL_MV] * BATTERY_CELLS + [65535] * (10 - BATTERY_CELLS)
+        return codec.battery_status_encode(
+            0, mavlink.MAV_BATTERY_FUNCTION_ALL, mavlink.MAV_BATTERY_TYPE_LIPO, 32767, cells, -1,
+            -1, -1, 100)
+
+    def _autopilot_version(self, link: Link) -> Any:
+        uid = 0x4344_0000_0000_0000 | self.sysid  # "CD" + sysid
+        return link.codec.autopilot_version_encode(
+            CAPABILITIES, FLIGHT_SW_VERSION, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, uid)
+
+
+_BUILDERS: dict[str, Callable[[Endpoint, Any, float], Any]] = {
+    "HEARTBEAT": Endpoint._heartbeat,
+    "SYS_STATUS": Endpoint._sys_status,
+    "EXTENDED_SYS_STATE": Endpoint._extended_sys_state,
+    "ATTITUDE": Endpoint._attitude,
+    "ATTITUDE_QUATERNION": Endpoint._attitude_quaternion,
+    "LOCAL_POSITION_NED": Endpoint._local_position_ned,
+    "GLOBAL_POSITION_INT": Endpoint._global_position_int,
+    "GPS_RAW_INT": Endpoint._gps_raw_int,
+    "HOME_POSITION": Endpoint._home_position,
+    "VFR_HUD": Endpoint._vfr_hud,
+    "BATTERY_STATUS": Endpoint._battery_status,
+}
+
+_INT_TYPES = (mavlink.MAV_PARAM_TYPE_INT32, mavlink.MAV_PARAM_TYPE_UINT32,
+              mavlink.MAV_PARAM_TYPE_INT16, mavlink.MAV_PARAM_TYPE_UINT16,
+              mavlink.MAV_PARAM_TYPE_INT8, mavlink.MAV_PARAM_TYPE_UINT8)
+
+
+def _us(t: float) -> int:
+    return int(round(t * 1e6))
+
+
+def _ms(t: float) -> int:
+    return int(round(t * 1e3)) & 0xFFFFFFFF
+
+
+def _i16(v: float) -> int:
+    return max(-32767, min(32767, int(round(v))))
+
+
+def _param_id(raw: Any) -> str:
+    if isinstance(raw, bytes):
+        raw = raw.decode("ascii", "replace")
+    return str(raw).rstrip("\x00")
+
+
+def _int_bits_to_float(value: int) -> float:
+    """PX4's bytewise encoding: an INT32's bits in PARAM_VALUE's float field."""
+    return float(struct.unpack("<f", struct.pack("<i", value))[0])
+
+
+def _float_bits_to_int(value: float) -> int:
+    return int(struct.unpack("<i", struct.pack("<f", value))[0])

@@ -1,0 +1,286 @@
+"""The stepping code that joins a lockstep simulation to its MAVLink endpoints, the real-time
+bridge (``counterdrone bridge``) and the replay of a recorded .tlog (``counterdrone replay``).
+
+``SimLoop.step`` is the one place the order of a step is defined, for every caller (bridge,
+replay, fixture recording, tests, training): each endpoint handles what arrived (``poll``),
+then sends the telemetry that is due, then the physics advances one step. Because a replay
+runs the same loop, feeding each recorded incoming frame before the poll at its recorded
+simulation time reproduces the flight bit for bit.
+
+Only ``Bridge.run`` reads the wall clock (to pace the simulation, and at start for the .tlog
+epoch and the signing timestamp); everything it drives runs on simulated time.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink
+
+from autopilot_emulator.mavlink_endpoint import (
+    COMPID,
+    Endpoint,
+    MemoryLink,
+    UdpTransport,
+    profile_for_url,
+)
+from autopilot_emulator.tlog import TlogWriter, read_records
+from sim_bridge.airframe import AirframeConfig
+from sim_bridge.lockstep import LockstepSim
+
+DEFAULT_URLS = ("udpout:127.0.0.1:14540", "udpout:127.0.0.1:14550")
+"""PX4 SITL style: send to an offboard API on 14540 and a ground station on 14550."""
+SIGNING_EPOCH_S = 1_420_070_400
+"""MAVLink 2 signing timestamps count 10 us units from 2015-01-01T00:00:00Z."""
+SCENARIO_TAG = "scenario: "
+"""Prefix of the STATUSTEXT the bridge sends at t = 0 naming its scenario (read by replay)."""
+
+
+# -- scenarios ----------------------------------------------------------------------------------
+def _hover(seed: int) -> LockstepSim:
+    """One F450 on its gear at the origin (sysid 1)."""
+    sim = LockstepSim(seed=seed)
+    sim.add_vehicle(AirframeConfig())
+    return sim
+
+
+SCENARIOS: dict[str, Callable[[int], LockstepSim]] = {"hover": _hover}
+"""Scenarios the bridge can run; ``hover`` is always available."""
+
+
+def build_scenario(name: str, seed: int = 0) -> LockstepSim:
+    try:
+        return SCENARIOS[name](seed)
+    except KeyError:
+        raise ValueError(f"unknown scenario {name!r}; known: {', '.join(SCENARIOS)}") from None
+
+
+# -- the stepping code ----------------------------------------------------------------------------
+class SimLoop:
+    """A lockstep simulation with one MAVLink endpoint per vehicle."""
+
+    def __init__(self, sim: LockstepSim, tlog: TlogWriter | None = None) -> None:
+        self.sim = sim
+        self.endpoints = [Endpoint(v.autopilot, v.airframe, tlog) for v in sim.vehicles]
+        self.tlog = tlog
+
+    def endpoint(self, sysid: int = 1) -> Endpoint:
+        for ep in self.endpoints:
+            if ep.sysid == sysid:
+                return ep
+        raise KeyError(f"no vehicle with sysid {sysid}")
+
+    def step(self) -> None:
+        sim = self.sim
+        now = sim.time_s
+        for ep in self.endpoints:
+            ep.poll(now)
+            ep.send_telemetry(now)
+        sim.step()
+
+    def run(self, seconds: float, every_step: Callable[[float], None] | None = None) -> None:
+        """Advance ``seconds`` of simulated time; ``every_step(now)`` runs before each step."""
+        n = int(round(seconds * self.sim.physics_hz))
+        for _ in range(n):
+            if every_step is not None:
+                every_step(self.sim.time_s)
+            self.step()
+
+    def close(self) -> None:
+        for ep in self.endpoints:
+            ep.close()
+        if self.tlog is not None:
+            self.tlog.close()
+
+
+# -- the real-time bridge -------------------------------------------------------------------------
+@dataclass
+class BridgeConfig:
+    """What ``counterdrone bridge`` runs."""
+
+    scenario: str = "hover"
+    """Scenario name (see SCENARIOS)."""
+    speed: float = 1.0
+    """Simulated seconds per wall-clock second."""
+    urls: tuple[str, ...] = DEFAULT_URLS
+    """MAVLink links of the learner's autopilot (sysid 1), pymavlink URL form."""
+    tlog: Path | None = None
+    """Write every frame in and out to this .tlog."""
+    signing_key: bytes | None = None
+    """32-byte MAVLink 2 signing key: when set, unsigned or badly signed frames are rejected."""
+    seed: int = 0
+    """Seed of the simulation's random sources."""
+
+
+@dataclass
+class Bridge:
+    """Runs a scenario paced by the wall clock with its MAVLink links open."""
+
+    config: BridgeConfig
+    loop: SimLoop | None = None
+    transports: list[UdpTransport] = field(default_factory=list)
+
+    def open(self) -> list[str]:
+        """Build the simulation and open the sockets; returns "where to connect" lines."""
+        cfg = self.config
+        if not cfg.speed > 0 or not math.isfinite(cfg.speed):
+            raise ValueError(f"--speed must be a positive number, got {cfg.speed}")
+        for url in cfg.urls:
+            UdpTransport(url)  # validate every URL before opening any socket
+        sim = build_scenario(cfg.scenario, cfg.seed)
+        tlog = None
+        if cfg.tlog is not None:
+            tlog = TlogWriter.create(cfg.tlog, base_us=int(time.time() * 1e6))
+        self.loop = loop = SimLoop(sim, tlog)
+        ep = loop.endpoint(1)
+        if cfg.signing_key is not None:
+            ep.enable_signing(cfg.signing_key,
+                              int((time.time() - SIGNING_EPOCH_S) * 1e5))
+        lines = []
+        for url in cfg.urls:
+            tr = UdpTransport(url)
+            tr.open()
+            self.transports.append(tr)
+            profile = profile_for_url(url)
+            ep.add_link(tr, profile, name=f"{profile}:{tr.port}")
+            if tr.listen:
+                lines.append(f"{url}  ({profile} link): the bridge listens; point a client "
+                             f"at udp {tr.host}:{tr.bound_port}")
+            else:
+                lines.append(f"{url}  ({profile} link): the bridge sends there; listen with "
+                             f"MAVSDK 'udpin://0.0.0.0:{tr.port}', QGC/MAVProxy "
+                             f"'udpin:0.0.0.0:{tr.port}'")
+        ep.announce(f"{SCENARIO_TAG}{cfg.scenario}")
+        return lines
+
+    def run(self, should_stop: Callable[[], bool], duration_s: float | None = None) -> None:
+        """Step the simulation in real time (x speed) until should_stop() or duration_s."""
+        loop = self.loop
+        if loop is None:
+            raise RuntimeError("Bridge.open() first")
+        sim = loop.sim
+        speed = self.config.speed
+        dt = sim.dt
+        wall0 = time.monotonic()
+        while not should_stop():
+            target = (time.monotonic() - wall0) * speed
+            if duration_s is not None:
+                target = min(target, duration_s)
+            steps = 0
+            while sim.time_s + 0.5 * dt < target and steps < 500:
+                loop.step()
+                steps += 1
+            if duration_s is not None and sim.time_s + 0.5 * dt >= duration_s:
+                break
+            if steps == 0:
+                time.sleep(min(0.002, dt / speed))
+            if loop.tlog is not None and sim.steps % 250 == 0:
+                loop.tlog.flush()
+
+    def summary(self) -> dict[str, Any]:
+        loop = self.loop
+        if loop is None:
+            return {}
+        ep = loop.endpoint(1)
+        cmd = ep.commander
+        n, e, d = loop.sim.vehicles[0].airframe.read_position_velocity()[:3]
+        return {
+            "scenario": self.config.scenario,
+            "sim_time_s": loop.sim.time_s,
+            "rejected_total": ep.rejected.total,
+            "rejected": dict(ep.rejected.counts),
+            "handled": dict(ep.handled),
+            "acks": dict(ep.acks),
+            "mode": cmd.nav_state.px4_name,
+            "armed": cmd.armed,
+            "position_ned_m": [n, e, d],
+            "tlog_records": loop.tlog.records if loop.tlog is not None else 0,
+        }
+
+    def close(self) -> None:
+        if self.loop is not None:
+            self.loop.close()
+
+
+# -- replay ------------------------------------------------------------------------------
+def replay(path: Path | str, scenario: str | None = None) -> dict[str, Any]:
+    """Re-simulate a recorded session: feed its incoming frames at their recorded times.
+
+    Returns the figures, including ``max_position_deviation_m`` between each recorded
+    LOCAL_POSITION_NED and the re-simulated position at the same time (float32, as sent).
+    """
+    records = read_records(path)
+    if not records:
+        raise ValueError(f"{path}: empty tlog")
+    decoder = mavlink.MAVLink(None)
+    decoder.robust_parsing = True
+    base_us = records[0][0]
+    first = decoder.decode(bytearray(records[0][1]))
+    sysid = first.get_srcSystem()
+    incoming: list[tuple[int, bytes]] = []
+    recorded_pos: dict[int, list[tuple[float, float, float]]] = {}
+    found_scenario = None
+    for t_us, frame in records:
+        msg = decoder.decode(bytearray(frame))
+        if msg.get_srcSystem() == sysid and msg.get_srcComponent() == COMPID:
+            mtype = msg.get_type()
+            if mtype == "LOCAL_POSITION_NED":
+                recorded_pos.setdefault(msg.time_boot_ms, []).append((msg.x, msg.y, msg.z))
+            elif mtype == "STATUSTEXT" and msg.text.startswith(SCENARIO_TAG):
+                found_scenario = found_scenario or msg.text[len(SCENARIO_TAG):]
+        else:
+            incoming.append((t_us - base_us, frame))
+    name = scenario or found_scenario or "hover"
+    sim = build_scenario(name)
+    loop = SimLoop(sim)
+    ep = loop.endpoint(sysid)
+    link = MemoryLink()
+    ep.add_link(link.vehicle, "quiet")
+    airframe = sim.vehicles[[e.sysid for e in loop.endpoints].index(sysid)].airframe
+    end_us = records[-1][0] - base_us
+    idx = 0
+    worst = 0.0
+    compared = 0
+    client = link.client
+    f32 = np.float32
+    while True:
+        now = sim.time_s
+        now_us = int(round(now * 1e6))
+        if now_us > end_us:
+            break
+        while idx < len(incoming) and incoming[idx][0] <= now_us:
+            client.write(incoming[idx][1])
+            idx += 1
+        for e in loop.endpoints:
+            e.poll(now)
+        ms = int(round(now * 1e3))
+        rec = recorded_pos.get(ms)
+        if rec is not None:
+            n, e_, d = airframe.read_position_velocity()[:3]
+            pos = (float(f32(n)), float(f32(e_)), float(f32(d)))
+            for r in rec:
+                worst = max(worst, math.dist(pos, r))
+                compared += 1
+        for e in loop.endpoints:
+            e.send_telemetry(now)
+        client.inbox.clear()
+        sim.step()
+    loop.close()
+    samples = sum(len(v) for v in recorded_pos.values())
+    return {
+        "tlog": str(path),
+        "scenario": name,
+        "sysid": sysid,
+        "records": len(records),
+        "incoming_replayed": idx,
+        "duration_s": end_us / 1e6,
+        "position_samples": samples,
+        "position_samples_compared": compared,
+        "max_position_deviation_m": worst if compared else math.nan,
+    }
