@@ -112,6 +112,8 @@ CAPABILITIES = (
 
 STATUSTEXT_MAX_PER_S = 10
 """STATUSTEXT messages sent per second at most; the rest are counted and summarised."""
+STATUSTEXT_QUEUE_MAX = 100
+"""STATUSTEXT messages waiting at most; older ones are dropped (and counted) beyond this."""
 REJECT_REPORT_PERIOD_S = 1.0
 """Bad-input summaries (STATUSTEXT) go out at most this often."""
 MAX_CHUNKS_PER_POLL = 256
@@ -694,25 +696,26 @@ class Endpoint:
             worst = max(rej.counts.items(), key=lambda kv: kv[1])
             self._statustext.append((mavlink.MAV_SEVERITY_WARNING,
                                      f"Rejected {new} msgs ({rej.total} total, most {worst[0]})"))
-        if not self._statustext:
+        queue = self._statustext
+        if not queue:
             return
         if now - self._st_window_start >= 1.0:
             self._st_window_start = now
             self._st_sent_in_window = 0
             if self._st_suppressed:
-                self._statustext.appendleft(
-                    (mavlink.MAV_SEVERITY_WARNING, f"{self._st_suppressed} statustexts dropped"))
+                queue.appendleft((mavlink.MAV_SEVERITY_WARNING,
+                                  f"{self._st_suppressed} statustexts dropped"))
                 self._st_suppressed = 0
-        while self._statustext:
-            severity, text = self._statustext.popleft()
-            if self._st_sent_in_window >= STATUSTEXT_MAX_PER_S:
-                self._st_suppressed += 1
-                continue
+        while queue and self._st_sent_in_window < STATUSTEXT_MAX_PER_S:
+            severity, text = queue.popleft()
             self._st_sent_in_window += 1
             for link in self.links:
                 link.now = now
                 self._send(link, link.codec.statustext_encode(
                     severity, text.encode("utf-8", "replace")[:50]))
+        while len(queue) > STATUSTEXT_QUEUE_MAX:  # a flood: keep the newest, count the rest
+            queue.popleft()
+            self._st_suppressed += 1
 
     def send_telemetry(self, now: float) -> None:
         """Send every stream that is due at simulated time ``now`` on every link."""

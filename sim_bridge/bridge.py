@@ -209,6 +209,16 @@ class Bridge:
 
 
 # -- replay ------------------------------------------------------------------------------
+def _vehicle_sysid(decoder: Any, records: list[tuple[int, bytes]]) -> int:
+    """The sysid of the autopilot that wrote the log: its first HEARTBEAT from compid 1."""
+    for _, frame in records:
+        msg = decoder.decode(bytearray(frame))
+        if (msg.get_type() == "HEARTBEAT" and msg.get_srcComponent() == COMPID
+                and msg.autopilot == mavlink.MAV_AUTOPILOT_PX4):
+            return int(msg.get_srcSystem())
+    raise ValueError("tlog holds no autopilot HEARTBEAT")
+
+
 def replay(path: Path | str, scenario: str | None = None) -> dict[str, Any]:
     """Re-simulate a recorded session: feed its incoming frames at their recorded times.
 
@@ -221,8 +231,7 @@ def replay(path: Path | str, scenario: str | None = None) -> dict[str, Any]:
     decoder = mavlink.MAVLink(None)
     decoder.robust_parsing = True
     base_us = records[0][0]
-    first = decoder.decode(bytearray(records[0][1]))
-    sysid = first.get_srcSystem()
+    sysid = _vehicle_sysid(decoder, records)
     incoming: list[tuple[int, bytes]] = []
     recorded_pos: dict[int, list[tuple[float, float, float]]] = {}
     found_scenario = None
