@@ -526,13 +526,17 @@ class Endpoint:
     def _ack(self, link: Link, cmd: CommandLong, res: Result) -> None:
         name = mavlink.enums["MAV_RESULT"][res.result].name
         self.acks[name] = self.acks.get(name, 0) + 1
+        if res.result in (DENIED, UNSUPPORTED):  # bad or unknown input, not a busy vehicle
+            self.rejected.add("bad_command")
         link.codec.send(link.codec.command_ack_encode(
             cmd.command, res.result, 0, 0, cmd.source_system, cmd.source_component))
         link.stats.sent += 1
 
-    def _reject(self, result: int, reason: str) -> Result:
+    def _reject(self, result: int, reason: str, cause: str = "") -> Result:
+        """Report a refusal; ``cause`` counts it (commands are counted at their ACK)."""
         self._say(mavlink.MAV_SEVERITY_WARNING, reason)
-        self.rejected.add("bad_command")
+        if cause:
+            self.rejected.add(cause)
         return Result(result, reason)
 
     def _set_message_interval(self, link: Link, msg_id: float, interval: float,
@@ -617,11 +621,12 @@ class Endpoint:
         name = _param_id(msg.param_id)
         if msg.param_index >= 0:
             if msg.param_index >= len(self._param_names):
-                self._reject(DENIED, f"PARAM_REQUEST_READ: no index {msg.param_index}")
+                self._reject(DENIED, f"PARAM_REQUEST_READ: no index {msg.param_index}",
+                             "bad_param")
                 return
             name = self._param_names[msg.param_index]
         if name not in self._param_index:
-            self._reject(DENIED, f"PARAM_REQUEST_READ: unknown {name!r}"[:50])
+            self._reject(DENIED, f"PARAM_REQUEST_READ: unknown {name!r}"[:50], "bad_param")
             return
         self._send_param(link, name)
 
@@ -630,7 +635,7 @@ class Endpoint:
             return
         name = _param_id(msg.param_id)
         if name not in self._param_index:
-            self._reject(DENIED, f"PARAM_SET: unknown {name!r}"[:50])
+            self._reject(DENIED, f"PARAM_SET: unknown {name!r}"[:50], "bad_param")
             return
         value = float(msg.param_value)
         if self.params.spec(name).kind == INT32 and msg.param_type in _INT_TYPES:
@@ -638,7 +643,7 @@ class Endpoint:
         try:
             self.params.set(name, value)
         except ParameterError as exc:
-            self._reject(DENIED, f"PARAM_SET {exc}"[:50])
+            self._reject(DENIED, f"PARAM_SET {exc}"[:50], "bad_param")
         self._send_param(link, name)  # PX4 answers with the value now in force
 
     # -- mission, time ----------------------------------------------------------------------------
@@ -694,8 +699,9 @@ class Endpoint:
             new = rej.total - rej.reported_total
             rej.reported_total = rej.total
             worst = max(rej.counts.items(), key=lambda kv: kv[1])
-            self._statustext.append((mavlink.MAV_SEVERITY_WARNING,
-                                     f"Rejected {new} msgs ({rej.total} total, most {worst[0]})"))
+            self._statustext.appendleft(  # first in line: a flood must not hide it
+                (mavlink.MAV_SEVERITY_WARNING,
+                 f"Rejected {new} msgs ({rej.total} total, most {worst[0]})"))
         queue = self._statustext
         if not queue:
             return
