@@ -171,6 +171,11 @@ class Commander:
             return LandedState.LANDING
         return LandedState.IN_AIR
 
+    @property
+    def took_off(self) -> bool:
+        """True once this vehicle has left the ground since arming (or spawned airborne)."""
+        return self._took_off
+
     def offboard_stream_ok(self, now: float) -> bool:
         """A setpoint stream is present: the last setpoint is younger than COM_OF_LOSS_T."""
         return now - self._offboard_time <= self.params["COM_OF_LOSS_T"]
@@ -371,6 +376,20 @@ class Commander:
         self._manual = _Sticks(mc.x / 1000.0, mc.y / 1000.0, mc.r / 1000.0, mc.z / 1000.0)
         self._manual_time = now
         return Result(ACCEPTED)
+
+    def spawn_airborne(self, now: float, est: VehicleEstimate) -> None:
+        """Start the simulation with this vehicle already flying: armed, in the air, holding
+        its position in AUTO.LOITER (home below it). A simulator facility (thesis episodes
+        start in flight); PX4 itself always boots on the ground."""
+        self.est = est
+        self.armed = True
+        self.landed = False
+        self._took_off = True
+        self._arm_time = now
+        self.home = Home(est.pos[0], est.pos[1], 0.0, est.yaw)
+        self._ground_down = 0.0
+        self.nav_state = NavState.AUTO_LOITER
+        self._enter(NavState.AUTO_LOITER, now)
 
     def on_crash(self, reason: str, now: float) -> None:
         if self.crashed is None:

@@ -114,6 +114,68 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_render(args: argparse.Namespace) -> int:
+    import statistics
+    import time
+
+    import cv2
+
+    from scenarios.presets import resolve
+    from sim_bridge.render_io import top_down_map, write_frame
+    from sim_bridge.scenario_sim import ScenarioSim
+
+    scenario = resolve(args.scenario)
+    ss = ScenarioSim(scenario, seed=args.seed)
+    ss.run(args.settle)
+    frame = ss.render()
+    times = []
+    for _ in range(args.frames):
+        t = time.perf_counter()
+        frame = ss.render()
+        times.append((time.perf_counter() - t) * 1e3)
+    out = Path(args.out)
+    paths = write_frame(out, frame, scenario.camera.max_range_m)
+    map_path = out / "map.png"
+    cv2.imwrite(str(map_path), top_down_map(ss))
+    paths.append(map_path)
+    result = {
+        "scenario": scenario.name,
+        "width": scenario.camera.width,
+        "height": scenario.camera.height,
+        "render_ms": statistics.median(times),
+        "render_ms_max": max(times),
+        "frames": args.frames,
+        "obstacles": ss.world.obstacle_counts(),
+        "drones_in_view": int(len(set(frame.drone_index[frame.drone_index >= 0].tolist()))),
+        "files": [str(p) for p in paths],
+    }
+    if not args.json:
+        print(f"{scenario.name}: {result['width']}x{result['height']} depth + RGB in "
+              f"{result['render_ms']:.2f} ms (median of {args.frames})")
+        print(f"obstacles: {result['obstacles']}")
+        print("wrote " + ", ".join(result["files"]))
+    emit_json(result, print_it=args.json)
+    return 0
+
+
+def _cmd_scenarios(args: argparse.Namespace) -> int:
+    from scenarios.presets import preset_names, resolve
+
+    rows: list[dict[str, Any]] = []
+    for name in preset_names():
+        sc = resolve(name)
+        world = sc.build_world()
+        rows.append({"name": name, "description": sc.description,
+                     "obstacles": world.obstacle_counts(),
+                     "drones": 1 + len(sc.drones)})
+    if not args.json:
+        for r in rows:
+            counts = " ".join(f"{k}={v}" for k, v in r["obstacles"].items())
+            print(f"{r['name']:32s} drones={r['drones']}  {counts}")
+    emit_json({"scenarios": rows}, print_it=args.json)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="counterdrone",
@@ -152,6 +214,18 @@ def build_parser() -> argparse.ArgumentParser:
                    help="scenario (default: the one the tlog names, else hover)")
     p.add_argument("--json", action="store_true", help="print one JSON object as last line")
     p.set_defaults(func=_cmd_replay)
+    p = sub.add_parser("render", help="render a scenario's cameras and top-down map")
+    p.add_argument("--scenario", required=True, help="preset name or .toml path")
+    p.add_argument("--out", required=True, type=Path, metavar="DIR")
+    p.add_argument("--seed", type=int, default=None, help="world seed (default: scenario's)")
+    p.add_argument("--frames", type=int, default=30, help="frames timed for render_ms")
+    p.add_argument("--settle", type=float, default=0.5, help="simulated seconds before render")
+    p.add_argument("--json", action="store_true", help="print one JSON object as last line")
+    p.set_defaults(func=_cmd_render)
+
+    p = sub.add_parser("scenarios", help="list the scenario presets")
+    p.add_argument("--json", action="store_true", help="print one JSON object as last line")
+    p.set_defaults(func=_cmd_scenarios)
     return parser
 
 

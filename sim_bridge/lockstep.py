@@ -14,6 +14,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from autopilot_emulator.autopilot import Autopilot
+from autopilot_emulator.commander import VehicleEstimate
 from autopilot_emulator.params import Parameters
 from sim_bridge.airframe import AirframeConfig, F450Airframe
 
@@ -52,8 +53,10 @@ class LockstepSim:
         config: AirframeConfig | None = None,
         params: dict[str, float] | None = None,
         sysid: int | None = None,
+        airborne: bool = False,
     ) -> Vehicle:
-        """Add an F450 (on its gear at the configured start, unless start_alt_m > 0)."""
+        """Add an F450 at the configured start: on its gear, or with ``airborne`` (and
+        ``start_alt_m`` > 0) already flying and holding position there."""
         if self.steps:
             raise RuntimeError("vehicles must be added before the first step")
         cfg = replace(config or AirframeConfig(), physics_hz=self.physics_hz)
@@ -62,6 +65,12 @@ class LockstepSim:
         airframe = F450Airframe(cfg)
         ap = Autopilot(prm, self.physics_hz, self.position_hz, cfg.origin)
         vehicle = Vehicle(sysid, airframe, ap)
+        if airborne:
+            if cfg.start_alt_m <= 0.0:
+                raise ValueError("an airborne start needs start_alt_m > 0")
+            ap.commander.spawn_airborne(0.0, VehicleEstimate(
+                (cfg.start_north_m, cfg.start_east_m, -cfg.start_alt_m), (0.0, 0.0, 0.0),
+                0.0, 0.0, cfg.start_yaw_rad))
         self.vehicles.append(vehicle)
         return vehicle
 

@@ -1,0 +1,267 @@
+"""Pinhole cameras rendered by open3d ray casting (CPU, no display).
+
+Camera frame: x right, y down, z forward (OpenCV). Mounted on the body (FRD) with an offset
+and a pitch; world frame NED. Depth is AirSim's DepthPerspective: metres along each pixel's
+ray (not along the optical axis), clipped at ``max_range_m``. RGB shades each surface by its
+category colour and the sun direction, with a sky gradient where rays hit nothing. Other
+drones are drawn from their F450 mesh at their current poses every frame: the mesh is built
+once in its body frame and only the rays that can reach a drone are cast against it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import open3d as o3d
+
+from sim_bridge.frames import Quat
+from sim_bridge.world import COLOURS, World, as_tensor, drone_mesh
+
+# Body (FRD) axes of the camera axes: cam x = body y, cam y = body z, cam z = body x.
+BODY_FROM_CAM = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+_INVALID_ID = o3d.t.geometry.RaycastingScene.INVALID_ID
+_LEVELS = 64
+"""Shading levels of the RGB palette."""
+DRONE_BOUND_M = 0.4
+"""Bounding-sphere radius of the drone mesh, m."""
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    """A body-mounted pinhole camera."""
+
+    width: int = 256
+    """Image width, px."""
+    height: int = 144
+    """Image height, px."""
+    hfov_deg: float = 90.0
+    """Horizontal field of view, deg (AirSim's default)."""
+    max_range_m: float = 100.0
+    """Depth beyond this (and sky) reads as this value, m."""
+    offset_frd_m: tuple[float, float, float] = (0.12, 0.0, 0.0)
+    """Mount position in the body frame, m."""
+    pitch_deg: float = 0.0
+    """Mount pitch, deg (positive up)."""
+    sun_ned: tuple[float, float, float] = (-0.4, 0.3, 0.85)
+    """Direction *to* the light's source is the negative of this: sunlight travels along it."""
+
+    def __post_init__(self) -> None:
+        if self.width < 2 or self.height < 2:
+            raise ValueError(f"camera size {self.width}x{self.height} too small")
+        if not 1.0 <= self.hfov_deg <= 170.0:
+            raise ValueError(f"hfov_deg {self.hfov_deg} outside [1, 170]")
+        if self.max_range_m <= 0.0:
+            raise ValueError("max_range_m must be positive")
+
+
+def _rot_from_quat(q: Quat) -> np.ndarray:
+    w, x, y, z = q
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+class _DroneShape:
+    """The F450 mesh in its own ray-casting scene, body frame."""
+
+    _instance: _DroneShape | None = None
+
+    def __init__(self) -> None:
+        self.scene = o3d.t.geometry.RaycastingScene()
+        cols = []
+        for colour, mesh in drone_mesh():
+            self.scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(mesh))
+            cols.append(COLOURS[colour])
+        self.colours = np.array(cols, np.float32) / 255.0
+
+    @classmethod
+    def get(cls) -> _DroneShape:
+        if cls._instance is None:
+            cls._instance = _DroneShape()
+        return cls._instance
+
+
+@dataclass
+class Frame:
+    """One rendered frame."""
+
+    depth_m: np.ndarray
+    """(H, W) float32, metres along the ray, max_range_m where nothing is hit."""
+    rgb: np.ndarray | None
+    """(H, W, 3) uint8, or None when not asked for."""
+    category: np.ndarray
+    """(H, W) int16: index into ``World.geometry_category``, -1 sky, -2 a drone."""
+    drone_index: np.ndarray
+    """(H, W) int16: index of the drone seen at each pixel, -1 none."""
+
+
+class PinholeCamera:
+    """Intrinsics, extrinsics and rendering of one camera."""
+
+    def __init__(self, config: CameraConfig | None = None) -> None:
+        self.config = cfg = config or CameraConfig()
+        w, h = cfg.width, cfg.height
+        self.fx = self.fy = (w / 2.0) / math.tan(math.radians(cfg.hfov_deg) / 2.0)
+        self.cx, self.cy = w / 2.0, h / 2.0
+        u, v = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
+        d = np.stack([(u - self.cx) / self.fx, (v - self.cy) / self.fy, np.ones_like(u)], -1)
+        self._dirs_cam = (d / np.linalg.norm(d, axis=2, keepdims=True)).reshape(-1, 3).astype(
+            np.float32)
+        self._palette_key: tuple[int, int] | None = None
+        self._palette_cache: tuple[np.ndarray, int, int] = (np.zeros((0, 3), np.uint8), 0, 0)
+        p = math.radians(cfg.pitch_deg)
+        # Mount pitch about body y (nose up positive).
+        mount = np.array([[math.cos(p), 0.0, math.sin(p)], [0.0, 1.0, 0.0],
+                          [-math.sin(p), 0.0, math.cos(p)]])
+        self._body_from_cam = mount @ BODY_FROM_CAM
+        self._rays = np.zeros((h * w, 6), np.float32)
+        self._sky = np.array(COLOURS["sky"], np.float32) / 255.0
+        sun = np.array(cfg.sun_ned, float)
+        self._to_sun = (-sun / np.linalg.norm(sun)).astype(np.float32)
+
+    @property
+    def K(self) -> np.ndarray:
+        """3x3 intrinsic matrix (pixel centres at half-integers, origin top-left)."""
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+    def pose(self, pos_ned: tuple[float, float, float], q: Quat
+             ) -> tuple[np.ndarray, np.ndarray]:
+        """World-from-camera rotation (3x3) and camera position (NED) for a body pose."""
+        r_wb = _rot_from_quat(q)
+        r_wc = r_wb @ self._body_from_cam
+        t = np.asarray(pos_ned, float) + r_wb @ np.asarray(self.config.offset_frd_m)
+        return r_wc, t
+
+    def extrinsics(self, pos_ned: tuple[float, float, float], q: Quat) -> np.ndarray:
+        """4x4 camera-from-world transform (OpenCV convention)."""
+        r_wc, t = self.pose(pos_ned, q)
+        m = np.eye(4)
+        m[:3, :3] = r_wc.T
+        m[:3, 3] = -r_wc.T @ t
+        return m
+
+    def project(self, points_ned: np.ndarray, pos_ned: tuple[float, float, float], q: Quat
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Pixel coordinates (N, 2), optical-axis depth (N,) and in-view mask of world points."""
+        r_wc, t = self.pose(pos_ned, q)
+        pc = (np.asarray(points_ned, float).reshape(-1, 3) - t) @ r_wc
+        z = pc[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = self.fx * pc[:, 0] / z + self.cx
+            v = self.fy * pc[:, 1] / z + self.cy
+        inside = (z > 0.0) & (u >= 0.0) & (u < self.config.width) & (v >= 0.0) & \
+            (v < self.config.height)
+        return np.stack([u, v], axis=1), z, inside
+
+    def unproject(self, u: float, v: float, ray_range_m: float,
+                  pos_ned: tuple[float, float, float], q: Quat) -> np.ndarray:
+        """World point at ray_range_m along the ray through pixel (u, v)."""
+        d = np.array([(u - self.cx) / self.fx, (v - self.cy) / self.fy, 1.0])
+        d /= np.linalg.norm(d)
+        r_wc, t = self.pose(pos_ned, q)
+        return t + r_wc @ d * ray_range_m
+
+    def in_view(self, point_ned: tuple[float, float, float], pos_ned: tuple[float, float, float],
+                q: Quat) -> bool:
+        return bool(self.project(np.array([point_ned]), pos_ned, q)[2][0])
+
+    def render(self, world: World, pos_ned: tuple[float, float, float], q: Quat,
+               drones: list[tuple[tuple[float, float, float], Quat]] | None = None,
+               rgb: bool = True) -> Frame:
+        """Render depth (and RGB) from a body pose, with the given other drones."""
+        cfg = self.config
+        h, w = cfg.height, cfg.width
+        r_wc, t = self.pose(pos_ned, q)
+        dirs = self._dirs_cam @ r_wc.T.astype(np.float32)
+        rays = self._rays
+        rays[:, :3] = t
+        rays[:, 3:] = dirs
+        ans = world.scene.cast_rays(as_tensor(rays))
+        depth = ans["t_hit"].numpy()
+        gid = ans["geometry_ids"].numpy().astype(np.intp)
+        miss = gid == _INVALID_ID
+        cat = np.where(miss, -1, gid).astype(np.int16)
+        drone_idx = np.full(h * w, -1, np.int16)
+        lam = None
+        if rgb:
+            lam = np.abs(ans["primitive_normals"].numpy() @ self._to_sun)
+        palette, sky_row, drone_row0 = self._palette(world)
+        row = np.where(miss, sky_row, gid) if rgb else None
+        for k, (dpos, dq) in enumerate(drones or ()):
+            hit = self._cast_drone(dpos, dq, t, r_wc, dirs, depth)
+            if hit is None:
+                continue
+            sel, th, normals_w, part = hit
+            depth[sel] = th
+            cat[sel] = -2
+            drone_idx[sel] = k
+            if rgb:
+                assert lam is not None and row is not None
+                lam[sel] = np.abs(normals_w @ self._to_sun)
+                row[sel] = drone_row0 + part
+        depth = np.minimum(depth, cfg.max_range_m).astype(np.float32)
+        image = None
+        if rgb:
+            assert lam is not None and row is not None
+            elev = np.clip(-dirs[:, 2], 0.0, 1.0)
+            sky = cat == -1
+            level = (np.where(sky, elev, lam) * (_LEVELS - 1) + 0.5).astype(np.intp)
+            image = np.take(palette, row * _LEVELS + level, axis=0).reshape(h, w, 3)
+        return Frame(depth.reshape(h, w), image, cat.reshape(h, w), drone_idx.reshape(h, w))
+
+    def _palette(self, world: World) -> tuple[np.ndarray, int, int]:
+        """Shaded colours of every geometry, the sky and the drone parts, by light level.
+
+        Rows: world geometries, then the sky, then the drone parts; each row holds _LEVELS
+        shades (Lambert 0..1 for surfaces, elevation 0..1 for the sky). Lookup by np.take is
+        several times faster than shading per pixel.
+        """
+        key = id(world), len(world.meshes)
+        if self._palette_key != key:
+            _ = world.scene
+            shape = _DroneShape.get()
+            lv = np.linspace(0.0, 1.0, _LEVELS, dtype=np.float32)[:, None]
+            rows = [c[None, :] * (0.45 + 0.55 * lv) for c in world.geometry_colour]
+            sky = np.array(COLOURS["sky"], np.float32) / 255.0
+            rows.append(sky[None, :] * (0.85 + 0.15 * lv) + (1.0 - lv) * 0.08)
+            rows.extend(c[None, :] * (0.45 + 0.55 * lv) for c in shape.colours)
+            pal = np.concatenate(rows).reshape(-1, 3)
+            self._palette_cache = ((np.clip(pal, 0, 1) * 255 + 0.5).astype(np.uint8),
+                                   len(world.geometry_colour), len(world.geometry_colour) + 1)
+            self._palette_key = key
+        return self._palette_cache
+
+    def _cast_drone(self, dpos: tuple[float, float, float], dq: Quat, t: np.ndarray,
+                    r_wc: np.ndarray, dirs: np.ndarray, depth: np.ndarray
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+        """Pixels where a drone is the nearest surface: (pixel ids, range, world normals,
+        drone part ids); only rays inside its projected bounding circle are cast."""
+        cfg = self.config
+        pc = r_wc.T @ (np.asarray(dpos, float) - t)
+        if pc[2] <= 0.05:
+            return None
+        rad_px = self.fx * DRONE_BOUND_M / max(pc[2] - DRONE_BOUND_M, 0.05)
+        u = self.fx * pc[0] / pc[2] + self.cx
+        v = self.fy * pc[1] / pc[2] + self.cy
+        u0, u1 = int(max(0, math.floor(u - rad_px))), int(min(cfg.width, math.ceil(u + rad_px)))
+        v0, v1 = int(max(0, math.floor(v - rad_px))), int(min(cfg.height, math.ceil(v + rad_px)))
+        if u0 >= u1 or v0 >= v1:
+            return None
+        cols, rows = np.meshgrid(np.arange(u0, u1), np.arange(v0, v1))
+        idx = (rows * cfg.width + cols).ravel()
+        r_wb = _rot_from_quat(dq)
+        rays = np.empty((len(idx), 6), np.float32)
+        rays[:, :3] = (t - np.asarray(dpos)) @ r_wb
+        rays[:, 3:] = dirs[idx] @ r_wb
+        ans = _DroneShape.get().scene.cast_rays(as_tensor(rays))
+        th = ans["t_hit"].numpy()
+        closer = th < depth[idx]  # false for misses (inf)
+        if not closer.any():
+            return None
+        normals = ans["primitive_normals"].numpy()[closer] @ r_wb.T
+        part = ans["geometry_ids"].numpy()[closer].astype(np.intp)
+        return idx[closer], th[closer], normals, part

@@ -1,0 +1,85 @@
+"""Collisions, geofence, ground impact and catch detection.
+
+Checked on the vehicles' true states (the world's, not an autopilot's estimate):
+
+- drone vs static mesh: distance from the CG to the nearest collidable surface below the
+  F450 radius (``DRONE_RADIUS_M``), category of that surface (house, tree, car, pole, cable);
+- drone vs drone: centre distance below twice the radius, category ``drone``; it is
+  *innocent* for the learner when the other drone was outside the learner's camera view;
+- ground: the airframe's crash detector (hard impact, flip) or touching the ground while
+  the scenario expects flight, category ``ground``;
+- geofence: beyond any of the six walls, category ``geofence``;
+- catch: the learner's centre within ``catch_radius_m`` of the target's.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from sim_bridge.camera import PinholeCamera
+from sim_bridge.frames import quat_from_euler
+from sim_bridge.lockstep import Vehicle
+from sim_bridge.world import DRONE_RADIUS_M, World
+
+
+@dataclass(frozen=True)
+class Event:
+    """Something that ends or marks an episode."""
+
+    kind: str
+    """collision, geofence, catch."""
+    category: str
+    """house, tree, car, pole, cable, drone, ground, geofence, or target (for a catch)."""
+    sysid: int
+    """The drone it happened to."""
+    position_ned: tuple[float, float, float]
+    time_s: float
+    other_sysid: int | None = None
+    innocent: bool = False
+    """A drone collision the learner could not see coming (other drone outside its view)."""
+    detail: str = ""
+
+
+def check_events(world: World, vehicles: list[Vehicle], learner: Vehicle,
+                 target: Vehicle | None, catch_radius_m: float, now: float,
+                 camera: PinholeCamera | None = None, expect_flight: bool = True
+                 ) -> list[Event]:
+    """All events of this instant, learner's first."""
+    events: list[Event] = []
+    pos = {v.sysid: v.airframe.read_position_velocity()[:3] for v in vehicles}
+    lp = pos[learner.sysid]
+    if target is not None and math.dist(lp, pos[target.sysid]) <= catch_radius_m:
+        events.append(Event("catch", "target", learner.sysid, lp, now, target.sysid))
+    pts = np.array([pos[v.sysid] for v in vehicles])
+    dist, cats = world.nearest_obstacle(pts)
+    for v, d, c in zip(vehicles, dist, cats, strict=True):
+        p = pos[v.sysid]
+        if d < DRONE_RADIUS_M:
+            events.append(Event("collision", c, v.sysid, p, now, detail=f"{d:.2f} m"))
+        crash = v.airframe.crashed
+        if crash is not None:
+            events.append(Event("collision", "ground", v.sysid, p, now, detail=crash))
+        elif expect_flight and v.airframe.on_ground() and v.autopilot.commander.took_off:
+            events.append(Event("collision", "ground", v.sysid, p, now, detail="ground contact"))
+        wall = world.geofence.violation(*p)
+        if wall is not None:
+            events.append(Event("geofence", "geofence", v.sysid, p, now, detail=wall))
+    for i, a in enumerate(vehicles):
+        for b in vehicles[i + 1:]:
+            if math.dist(pos[a.sysid], pos[b.sysid]) >= 2.0 * DRONE_RADIUS_M:
+                continue
+            if target is not None and {a.sysid, b.sysid} == {learner.sysid, target.sysid}:
+                continue  # touching the target is the catch
+            for me, other in ((a, b), (b, a)):
+                innocent = False
+                if me is learner and camera is not None:
+                    roll, pitch, yaw = learner.airframe.read_euler()
+                    innocent = not camera.in_view(pos[other.sysid], lp,
+                                                  quat_from_euler(roll, pitch, yaw))
+                events.append(Event("collision", "drone", me.sysid, pos[me.sysid], now,
+                                    other.sysid, innocent))
+    events.sort(key=lambda ev: ev.sysid != learner.sysid)
+    return events

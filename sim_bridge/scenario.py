@@ -1,0 +1,324 @@
+"""Scenario files (TOML): world layout, geofence, drones and their behaviours, camera.
+
+A scenario is data; ``load_scenario(path)`` turns a file into a frozen ``Scenario`` and every
+problem into a ``ScenarioError`` naming the file, the key and what is wrong. ``build(...)``
+creates the world and checks that no drone starts inside an obstacle or outside the geofence.
+
+Schema (all positions NED metres; ``start`` = [north, east, altitude above ground]):
+
+    name = "low-alt-4m"
+    description = "..."
+    seed = 3
+    catch_radius_m = 1.0
+    [geofence]           x_min, x_max, y_min, y_max, floor_alt_m, ceiling_alt_m
+    [neighbourhood]      houses_per_row, rows, trees, cars, poles, road_half_width_m,
+                         cross_roads_x   (omit the table for open ground)
+    [[box]]              category, north_m, east_m, size_x_m, size_y_m, height_m, yaw_deg
+    [camera]             width, height, hfov_deg, max_range_m, pitch_deg
+    [learner]            start, yaw_deg
+    [[drone]]            role ("target" | "random" | "obstacle"), start, yaw_deg,
+                         behaviour ("hover" | "random_walk" | "constant_altitude" | "path"),
+                         region = [[x0, x1], [y0, y1]], step_m, speed_m_s, heading_deg,
+                         path = [[n, e, alt], ...]
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+from sim_bridge.camera import CameraConfig
+from sim_bridge.world import (
+    COLLIDABLE,
+    DRONE_RADIUS_M,
+    BoxObstacle,
+    Geofence,
+    NeighbourhoodLayout,
+    World,
+    build_world,
+)
+
+ROLES = ("target", "random", "obstacle")
+BEHAVIOURS = ("hover", "random_walk", "constant_altitude", "path")
+
+
+class ScenarioError(ValueError):
+    """A scenario file that cannot be used; the message names file, key and problem."""
+
+
+@dataclass(frozen=True)
+class DroneSpec:
+    """One drone of a scenario (the learner or traffic)."""
+
+    role: str = "learner"
+    """learner, target, random or obstacle."""
+    start: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """[north, east, altitude] at start, m; altitude 0 = on the ground."""
+    yaw_deg: float = 0.0
+    """Initial heading, deg from north."""
+    behaviour: str = "hover"
+    """How traffic flies: hover, random_walk, constant_altitude or path."""
+    region: tuple[tuple[float, float], tuple[float, float]] | None = None
+    """[[x_min, x_max], [y_min, y_max]] for random_walk / constant_altitude."""
+    step_m: float = 1.0
+    """Largest random-walk move per decision period, m (thesis: 1 m per step)."""
+    speed_m_s: float = 1.0
+    """Cruise speed for constant_altitude and path, m/s."""
+    heading_deg: float = 90.0
+    """Initial course for constant_altitude, deg."""
+    path: tuple[tuple[float, float, float], ...] = ()
+    """Waypoints [north, east, altitude] for behaviour = path (looped)."""
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A complete scenario."""
+
+    name: str
+    description: str = ""
+    seed: int = 0
+    catch_radius_m: float = 1.0
+    geofence: Geofence = Geofence()
+    layout: NeighbourhoodLayout | None = None
+    boxes: tuple[BoxObstacle, ...] = ()
+    camera: CameraConfig = CameraConfig()
+    learner: DroneSpec = DroneSpec()
+    drones: tuple[DroneSpec, ...] = ()
+    source: str = "<builtin>"
+    extra: dict[str, Any] = field(default_factory=dict)
+    """Tables this module does not interpret (environment settings of later layers)."""
+
+    def build_world(self, seed: int | None = None) -> World:
+        """The world of this scenario; raises ScenarioError when a drone starts in a wall."""
+        world = build_world(self.geofence, self.layout, self.seed if seed is None else seed,
+                            self.boxes)
+        check_placement(self, world)
+        return world
+
+
+HOVER = Scenario(name="hover", description="One F450 on the ground at the origin, open field.")
+
+
+# -- loading -------------------------------------------------------------------------------
+TOP_KEYS = {"name", "description", "seed", "catch_radius_m", "geofence", "neighbourhood", "box",
+            "camera", "learner", "drone", "env"}
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    """Parse and validate a scenario file."""
+    p = Path(path)
+    src = str(p)
+    try:
+        data = tomllib.loads(p.read_text())
+    except FileNotFoundError:
+        raise ScenarioError(f"{src}: no such scenario file") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(f"{src}: not valid TOML: {exc}") from None
+    return parse_scenario(data, src)
+
+
+def parse_scenario(data: dict[str, Any], src: str) -> Scenario:
+    unknown = set(data) - TOP_KEYS
+    if unknown:
+        raise ScenarioError(f"{src}: key {sorted(unknown)[0]!r}: unknown key "
+                            f"(expected one of {sorted(TOP_KEYS)})")
+    name = _get(data, "name", str, src, "name")
+    desc = _get(data, "description", str, src, "description", "")
+    seed = _get(data, "seed", int, src, "seed", 0)
+    catch = _get(data, "catch_radius_m", float, src, "catch_radius_m", 1.0)
+    if catch <= 0:
+        raise ScenarioError(f"{src}: key 'catch_radius_m': must be positive, got {catch}")
+    fence = _dataclass_from(Geofence, data.get("geofence", {}), src, "geofence")
+    if fence.x_min >= fence.x_max or fence.y_min >= fence.y_max or \
+            fence.floor_alt_m >= fence.ceiling_alt_m:
+        raise ScenarioError(f"{src}: key 'geofence': limits are empty or inverted: {fence}")
+    layout = None
+    if "neighbourhood" in data:
+        layout = _dataclass_from(NeighbourhoodLayout, data["neighbourhood"], src,
+                                 "neighbourhood")
+    boxes = []
+    for i, b in enumerate(_list_of_tables(data, "box", src)):
+        box = _dataclass_from(BoxObstacle, b, src, f"box[{i}]")
+        if box.category not in COLLIDABLE:
+            raise ScenarioError(f"{src}: key 'box[{i}].category': {box.category!r} is not one "
+                                f"of {list(COLLIDABLE)}")
+        if min(box.size_x_m, box.size_y_m, box.height_m) <= 0:
+            raise ScenarioError(f"{src}: key 'box[{i}]': sizes must be positive")
+        boxes.append(box)
+    try:
+        camera = _dataclass_from(CameraConfig, data.get("camera", {}), src, "camera")
+    except ValueError as exc:
+        if isinstance(exc, ScenarioError):
+            raise
+        raise ScenarioError(f"{src}: key 'camera': {exc}") from None
+    learner = _drone(data.get("learner", {}), src, "learner", learner=True)
+    drones = tuple(_drone(d, src, f"drone[{i}]")
+                   for i, d in enumerate(_list_of_tables(data, "drone", src)))
+    return Scenario(name=name, description=desc, seed=seed, catch_radius_m=catch,
+                    geofence=fence, layout=layout, boxes=tuple(boxes), camera=camera,
+                    learner=learner, drones=drones, source=src,
+                    extra={"env": data.get("env", {})})
+
+
+def _drone(d: Any, src: str, key: str, learner: bool = False) -> DroneSpec:
+    if not isinstance(d, dict):
+        raise ScenarioError(f"{src}: key {key!r}: expected a table")
+    d = dict(d)
+    if learner:
+        if "role" in d and d["role"] != "learner":
+            raise ScenarioError(f"{src}: key '{key}.role': the learner's role is 'learner'")
+        allowed = {"start", "yaw_deg"}
+        extra = set(d) - allowed
+        if extra:
+            raise ScenarioError(f"{src}: key '{key}.{sorted(extra)[0]}': unknown key "
+                                f"(learner takes {sorted(allowed)})")
+    spec = _dataclass_from(DroneSpec, d, src, key, convert={
+        "start": lambda v, k: _vec(v, 3, src, k),
+        "region": lambda v, k: _region(v, src, k),
+        "path": lambda v, k: tuple(_vec(p, 3, src, f"{k}[{i}]") for i, p in enumerate(v)),
+    })
+    if not learner:
+        if spec.role not in ROLES:
+            raise ScenarioError(f"{src}: key '{key}.role': {spec.role!r} is not one of "
+                                f"{list(ROLES)}")
+        if spec.behaviour not in BEHAVIOURS:
+            raise ScenarioError(f"{src}: key '{key}.behaviour': {spec.behaviour!r} is not one "
+                                f"of {list(BEHAVIOURS)}")
+        if spec.behaviour in ("random_walk", "constant_altitude") and spec.region is None:
+            raise ScenarioError(f"{src}: key '{key}.region': required for behaviour "
+                                f"{spec.behaviour!r}")
+        if spec.behaviour == "path" and len(spec.path) < 2:
+            raise ScenarioError(f"{src}: key '{key}.path': needs at least two waypoints")
+        if spec.step_m <= 0 or spec.speed_m_s <= 0:
+            raise ScenarioError(f"{src}: key '{key}': step_m and speed_m_s must be positive")
+    if spec.start[2] < 0:
+        raise ScenarioError(f"{src}: key '{key}.start': altitude {spec.start[2]} below ground")
+    return spec
+
+
+def _vec(v: Any, n: int, src: str, key: str) -> tuple[float, ...]:
+    if not isinstance(v, list) or len(v) != n or not all(
+            isinstance(x, int | float) and not isinstance(x, bool) for x in v):
+        raise ScenarioError(f"{src}: key {key!r}: expected a list of {n} numbers, got {v!r}")
+    out = tuple(float(x) for x in v)
+    if not all(math.isfinite(x) for x in out):
+        raise ScenarioError(f"{src}: key {key!r}: values must be finite, got {v!r}")
+    return out
+
+
+def _region(v: Any, src: str, key: str) -> tuple[tuple[float, float], tuple[float, float]]:
+    if not isinstance(v, list) or len(v) != 2:
+        raise ScenarioError(f"{src}: key {key!r}: expected [[x_min, x_max], [y_min, y_max]]")
+    xs = _vec(v[0], 2, src, f"{key}[0]")
+    ys = _vec(v[1], 2, src, f"{key}[1]")
+    if xs[0] >= xs[1] or ys[0] >= ys[1]:
+        raise ScenarioError(f"{src}: key {key!r}: empty or inverted region {v!r}")
+    return (xs[0], xs[1]), (ys[0], ys[1])
+
+
+def _list_of_tables(data: dict[str, Any], key: str, src: str) -> list[dict[str, Any]]:
+    v = data.get(key, [])
+    if not isinstance(v, list) or not all(isinstance(x, dict) for x in v):
+        raise ScenarioError(f"{src}: key {key!r}: expected an array of tables ([[{key}]])")
+    return v
+
+
+def _get(data: dict[str, Any], key: str, kind: type, src: str, name: str,
+         default: Any = ...) -> Any:
+    if key not in data:
+        if default is ...:
+            raise ScenarioError(f"{src}: key {name!r}: missing")
+        return default
+    return _check_type(data[key], kind, src, name)
+
+
+def _check_type(v: Any, kind: Any, src: str, name: str) -> Any:
+    if kind is float:
+        if isinstance(v, bool) or not isinstance(v, int | float):
+            raise ScenarioError(f"{src}: key {name!r}: expected a number, got {v!r}")
+        if not math.isfinite(v):
+            raise ScenarioError(f"{src}: key {name!r}: must be finite, got {v!r}")
+        return float(v)
+    if kind is int:
+        if isinstance(v, bool) or not isinstance(v, int):
+            raise ScenarioError(f"{src}: key {name!r}: expected an integer, got {v!r}")
+        return v
+    if kind is str:
+        if not isinstance(v, str):
+            raise ScenarioError(f"{src}: key {name!r}: expected a string, got {v!r}")
+        return v
+    return v
+
+
+def _dataclass_from(cls: Any, table: Any, src: str, key: str,
+                    convert: dict[str, Any] | None = None) -> Any:
+    if not isinstance(table, dict):
+        raise ScenarioError(f"{src}: key {key!r}: expected a table")
+    known = {f.name: f for f in fields(cls)}
+    kwargs: dict[str, Any] = {}
+    for k, v in table.items():
+        if k not in known:
+            raise ScenarioError(f"{src}: key '{key}.{k}': unknown key (expected one of "
+                                f"{sorted(known)})")
+        full = f"{key}.{k}"
+        if convert and k in convert:
+            kwargs[k] = convert[k](v, full)
+            continue
+        default = known[k].default
+        if isinstance(default, bool):
+            if not isinstance(v, bool):
+                raise ScenarioError(f"{src}: key {full!r}: expected true/false, got {v!r}")
+            kwargs[k] = v
+        elif isinstance(default, int) and not isinstance(default, bool) and \
+                known[k].type in ("int", int):
+            kwargs[k] = _check_type(v, int, src, full)
+        elif isinstance(default, float | int):
+            kwargs[k] = _check_type(v, float, src, full)
+        elif isinstance(default, str):
+            kwargs[k] = _check_type(v, str, src, full)
+        elif isinstance(default, tuple):
+            if not isinstance(v, list):
+                raise ScenarioError(f"{src}: key {full!r}: expected a list, got {v!r}")
+            kwargs[k] = tuple(_check_type(x, float, src, f"{full}[{i}]")
+                              for i, x in enumerate(v))
+        else:
+            kwargs[k] = v
+    try:
+        return cls(**kwargs)
+    except (TypeError, ValueError) as exc:
+        raise ScenarioError(f"{src}: key {key!r}: {exc}") from None
+
+
+# -- placement checks ----------------------------------------------------------------------
+def drone_start_ned(spec: DroneSpec) -> tuple[float, float, float]:
+    n, e, alt = spec.start
+    return n, e, -alt
+
+
+def check_placement(scenario: Scenario, world: World) -> None:
+    """Every drone starts inside the geofence and clear of obstacles and of each other."""
+    import numpy as np
+
+    src = scenario.source
+    specs = [("learner", scenario.learner)] + [(f"drone[{i}]", d)
+                                               for i, d in enumerate(scenario.drones)]
+    pts = np.array([drone_start_ned(s) for _, s in specs])
+    dist, cats = world.nearest_obstacle(pts)
+    inside = world.inside_obstacle(pts)
+    for (key, spec), d, c, ins, p in zip(specs, dist, cats, inside, pts, strict=True):
+        wall = scenario.geofence.violation(*p)
+        if wall is not None:
+            raise ScenarioError(f"{src}: key '{key}.start': {list(spec.start)} is outside the "
+                                f"geofence ({wall})")
+        if ins or d < DRONE_RADIUS_M:
+            raise ScenarioError(f"{src}: key '{key}.start': {list(spec.start)} is inside or "
+                                f"touching a {c} ({d:.2f} m from it, drone radius "
+                                f"{DRONE_RADIUS_M} m)")
+    for i in range(len(specs)):
+        for j in range(i + 1, len(specs)):
+            if float(np.linalg.norm(pts[i] - pts[j])) < 2 * DRONE_RADIUS_M:
+                raise ScenarioError(f"{src}: key '{specs[j][0]}.start': overlaps "
+                                    f"{specs[i][0]}")

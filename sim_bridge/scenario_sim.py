@@ -1,0 +1,80 @@
+"""A scenario brought to life: world, learner, traffic pilots, camera and events on one
+lockstep clock. This is what the environments and the real-time bridge step.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from sim_bridge.airframe import AirframeConfig
+from sim_bridge.camera import Frame, PinholeCamera
+from sim_bridge.events import Event, check_events
+from sim_bridge.frames import Quat, quat_from_euler
+from sim_bridge.lockstep import LockstepSim, Vehicle
+from sim_bridge.scenario import DroneSpec, Scenario
+from sim_bridge.traffic import TrafficPilot
+from sim_bridge.world import World
+
+
+def _config(spec: DroneSpec) -> AirframeConfig:
+    n, e, alt = spec.start
+    return AirframeConfig(start_north_m=n, start_east_m=e, start_alt_m=alt,
+                          start_yaw_rad=math.radians(spec.yaw_deg))
+
+
+class ScenarioSim:
+    """One scenario instance; learner is sysid 1, traffic 2, 3, ... in file order."""
+
+    def __init__(self, scenario: Scenario, seed: int | None = None, physics_hz: float = 250.0,
+                 world: World | None = None) -> None:
+        self.scenario = scenario
+        self.seed = scenario.seed if seed is None else seed
+        self.world = world if world is not None else scenario.build_world(self.seed)
+        self.sim = LockstepSim(physics_hz=physics_hz, seed=self.seed)
+        ls = scenario.learner
+        self.learner = self.sim.add_vehicle(_config(ls), sysid=1, airborne=ls.start[2] > 0)
+        self.traffic: list[TrafficPilot] = []
+        self.target: Vehicle | None = None
+        rngs = np.random.default_rng(self.seed).spawn(max(1, len(scenario.drones)))
+        for i, spec in enumerate(scenario.drones):
+            v = self.sim.add_vehicle(_config(spec), sysid=i + 2, airborne=spec.start[2] > 0)
+            self.traffic.append(TrafficPilot(v, spec, rngs[i]))
+            if spec.role == "target" and self.target is None:
+                self.target = v
+        self.camera = PinholeCamera(scenario.camera)
+
+    @property
+    def time_s(self) -> float:
+        return self.sim.time_s
+
+    @property
+    def vehicles(self) -> list[Vehicle]:
+        return self.sim.vehicles
+
+    def step(self) -> None:
+        now = self.sim.time_s
+        for pilot in self.traffic:
+            pilot.update(now)
+        self.sim.step()
+
+    def run(self, seconds: float) -> None:
+        for _ in range(int(round(seconds * self.sim.physics_hz))):
+            self.step()
+
+    def events(self) -> list[Event]:
+        return check_events(self.world, self.sim.vehicles, self.learner, self.target,
+                            self.scenario.catch_radius_m, self.sim.time_s, self.camera,
+                            expect_flight=True)
+
+    @staticmethod
+    def pose(v: Vehicle) -> tuple[tuple[float, float, float], Quat]:
+        n, e, d = v.airframe.read_position_velocity()[:3]
+        return (n, e, d), quat_from_euler(*v.airframe.read_euler())
+
+    def render(self, rgb: bool = True, camera: PinholeCamera | None = None) -> Frame:
+        """The learner's front camera with every other drone at its current pose."""
+        pos, q = self.pose(self.learner)
+        others = [self.pose(v) for v in self.sim.vehicles if v is not self.learner]
+        return (camera or self.camera).render(self.world, pos, q, others, rgb=rgb)
