@@ -116,8 +116,9 @@ STATUSTEXT_QUEUE_MAX = 100
 """STATUSTEXT messages waiting at most; older ones are dropped (and counted) beyond this."""
 REJECT_REPORT_PERIOD_S = 1.0
 """Bad-input summaries (STATUSTEXT) go out at most this often."""
-MAX_CHUNKS_PER_POLL = 256
-"""Datagrams read per link per poll at most, so a flood cannot stall the simulation."""
+MAX_CHUNKS_PER_POLL = 1024
+"""Datagrams read per link per poll at most, so a flood cannot stall the simulation (at the
+50 Hz poll of ``SimLoop`` that is 51,200 datagrams/s per link)."""
 
 # SYS_STATUS sensor bits reported present, enabled and (unless failing) healthy.
 _S = mavlink
@@ -366,6 +367,8 @@ class Endpoint:
         self._param_names = self.params.names()
         self._param_index = {n: i for i, n in enumerate(self._param_names)}
         self._next_due_any_us = 0
+        self.next_telemetry_s = 0.0
+        """Simulated time of the next due stream: callers may skip send_telemetry before it."""
         self._now = 0.0
         self._handlers: dict[int, Callable[[Link, Any], None]] = {
             mavlink.MAVLINK_MSG_ID_HEARTBEAT: self._on_heartbeat,
@@ -557,6 +560,7 @@ class Endpoint:
             us = max(int(interval), 1000)  # at most 1 kHz
         link.set_interval(name, us, _us(now))
         self._next_due_any_us = 0
+        self.next_telemetry_s = 0.0
         return Result(ACCEPTED)
 
     def _request_message(self, link: Link, msg_id: float, param2: float, now: float) -> Result:
@@ -689,10 +693,12 @@ class Endpoint:
     def _drain_statustext(self, now: float) -> None:
         """Commander and endpoint STATUSTEXT out on every link, at most STATUSTEXT_MAX_PER_S."""
         pending = self.commander.statustext
+        rej = self.rejected
+        if not pending and not self._statustext and rej.total == rej.reported_total:
+            return  # the common case, kept cheap: this runs at every poll
         if pending:
             self._statustext.extend(pending)
             pending.clear()
-        rej = self.rejected
         if rej.total != rej.reported_total and now - self._last_reject_report \
                 >= REJECT_REPORT_PERIOD_S:
             self._last_reject_report = now
@@ -748,6 +754,7 @@ class Endpoint:
                 if t < next_any:
                     next_any = t
         self._next_due_any_us = next_any
+        self.next_telemetry_s = next_any * 1e-6 - 1e-7
 
     def send_now(self, names: Iterable[str], now: float, link: Link | None = None) -> None:
         """Send the named streams once, now (a training client's snapshot)."""

@@ -2,8 +2,9 @@
 bridge (``counterdrone bridge``) and the replay of a recorded .tlog (``counterdrone replay``).
 
 ``SimLoop.step`` is the one place the order of a step is defined, for every caller (bridge,
-replay, fixture recording, tests, training): each endpoint handles what arrived (``poll``),
-then sends the telemetry that is due, then the physics advances one step. Because a replay
+replay, fixture recording, tests, training): at every position-loop tick (50 Hz, the rate the
+commander acts on input) each endpoint handles what arrived (``poll``); at every physics step
+each sends the telemetry that is due; then the physics advances one step. Because a replay
 runs the same loop, feeding each recorded incoming frame before the poll at its recorded
 simulation time reproduces the flight bit for bit.
 
@@ -69,6 +70,9 @@ class SimLoop:
         self.sim = sim
         self.endpoints = [Endpoint(v.autopilot, v.airframe, tlog) for v in sim.vehicles]
         self.tlog = tlog
+        self.poll_every = int(round(sim.physics_hz / sim.position_hz))
+        """Physics steps per poll: the endpoints read their input at the position-loop rate,
+        in the step in which the commander runs (the benchmark's figures depend on it)."""
 
     def endpoint(self, sysid: int = 1) -> Endpoint:
         for ep in self.endpoints:
@@ -79,18 +83,59 @@ class SimLoop:
     def step(self) -> None:
         sim = self.sim
         now = sim.time_s
+        poll = sim.steps % self.poll_every == 0
         for ep in self.endpoints:
-            ep.poll(now)
-            ep.send_telemetry(now)
+            if poll:
+                ep.poll(now)
+            if now >= ep.next_telemetry_s:
+                ep.send_telemetry(now)
         sim.step()
 
     def run(self, seconds: float, every_step: Callable[[float], None] | None = None) -> None:
-        """Advance ``seconds`` of simulated time; ``every_step(now)`` runs before each step."""
-        n = int(round(seconds * self.sim.physics_hz))
+        """Advance ``seconds`` of simulated time; ``every_step(now)`` runs before each step.
+
+        Without ``every_step`` the physics runs in tight runs between events (a poll, a due
+        stream), with exactly the calls ``step()`` would make: this loop runs 250 times per
+        simulated second of every env step, and its Python overhead counts.
+        """
+        sim = self.sim
+        n = int(round(seconds * sim.physics_hz))
+        if every_step is None:
+            self._run_events(n)
+            return
+        step = self.step
+        dt = sim.dt
         for _ in range(n):
-            if every_step is not None:
-                every_step(self.sim.time_s)
-            self.step()
+            every_step(sim.steps * dt)
+            step()
+
+    def _run_events(self, n: int) -> None:
+        sim = self.sim
+        eps = self.endpoints
+        every = self.poll_every
+        sim_step = sim.step
+        dt = sim.dt
+        end = sim.steps + n
+        while sim.steps < end:
+            steps = sim.steps
+            now = steps * dt  # == sim.time_s
+            if steps % every == 0:
+                for ep in eps:
+                    ep.poll(now)
+            t_next = math.inf
+            for ep in eps:
+                if now >= ep.next_telemetry_s:
+                    ep.send_telemetry(now)
+                t_next = min(t_next, ep.next_telemetry_s)
+            sim_step()
+            # Up to (not into) the next step at which step() would do anything: the next
+            # poll, or one step before the next stream is due (stopping early only costs a
+            # check there).
+            stop = min(end, steps - steps % every + every)
+            if t_next < math.inf:
+                stop = min(stop, int(t_next / dt) - 1)
+            while sim.steps < stop:
+                sim_step()
 
     def close(self) -> None:
         for ep in self.endpoints:
@@ -258,28 +303,23 @@ def replay(path: Path | str, scenario: str | None = None) -> dict[str, Any]:
     compared = 0
     client = link.client
     f32 = np.float32
-    while True:
-        now = sim.time_s
+
+    def feed_and_compare(now: float) -> None:
+        nonlocal idx, worst, compared
         now_us = int(round(now * 1e6))
-        if now_us > end_us:
-            break
         while idx < len(incoming) and incoming[idx][0] <= now_us:
             client.write(incoming[idx][1])
             idx += 1
-        for e in loop.endpoints:
-            e.poll(now)
-        ms = int(round(now * 1e3))
-        rec = recorded_pos.get(ms)
-        if rec is not None:
-            n, e_, d = airframe.read_position_velocity()[:3]
-            pos = (float(f32(n)), float(f32(e_)), float(f32(d)))
+        client.inbox.clear()  # the replayed endpoint's answers are not needed
+        rec = recorded_pos.get(int(round(now * 1e3)))
+        if rec is not None:  # telemetry of this step is built from the state before it
+            n, e, d = airframe.read_position_velocity()[:3]
+            pos = (float(f32(n)), float(f32(e)), float(f32(d)))
             for r in rec:
                 worst = max(worst, math.dist(pos, r))
                 compared += 1
-        for e in loop.endpoints:
-            e.send_telemetry(now)
-        client.inbox.clear()
-        sim.step()
+
+    loop.run(end_us / 1e6 + sim.dt, feed_and_compare)
     loop.close()
     samples = sum(len(v) for v in recorded_pos.values())
     return {

@@ -43,7 +43,9 @@ class Rig:
         return self.client.recv()
 
     def step(self) -> list[Any]:
-        self.loop.step()
+        """One position-loop tick (the endpoint polls once in it); what the client got."""
+        for _ in range(self.loop.poll_every):
+            self.loop.step()
         return self.client.recv()
 
     def acks(self, msgs: list[Any]) -> list[tuple[int, int]]:

@@ -68,17 +68,17 @@ def test_set_message_interval_changes_stops_and_restores() -> None:
     rig = Rig()
     c = rig.client
     c.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, MSG_LPN, 50_000)  # 20 Hz
-    msgs = rig.run(0.004)
+    msgs = rig.step()
     assert rig.acks(msgs) == [(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0)]
     assert abs(counts(rig.run(5.0))["LOCAL_POSITION_NED"] - 100) <= 1
     c.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, MSG_LPN, -1)
-    rig.run(0.004)
+    rig.step()
     assert counts(rig.run(5.0))["LOCAL_POSITION_NED"] == 0
     c.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, MSG_LPN, 0)
     rig.run(0.004)
     assert abs(counts(rig.run(5.0))["LOCAL_POSITION_NED"] - 5) <= 1
     c.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAVLINK_MSG_ID_HEARTBEAT, 100_000)
-    msgs = rig.run(0.004)
+    msgs = rig.step()
     assert rig.acks(msgs) == [(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAV_RESULT_DENIED)]
 
 
@@ -341,3 +341,22 @@ def test_memory_link_carries_encoded_frames() -> None:
     raw = link.vehicle.read()
     assert raw[0] == 0xFD and raw[7] == 0  # MAVLink 2, HEARTBEAT id 0
     assert link.vehicle.read() == b""
+
+
+def test_event_loop_equals_per_step_loop() -> None:
+    """SimLoop.run's fast path (tight physics runs between events) makes the same calls as
+    step() at every step: same frames out, same trajectory."""
+    out = []
+    for fast in (True, False):
+        rig = Rig("onboard")
+        raw: list[bytes] = []
+        rig.client.command(ARM, 1.0)
+        rig.client.takeoff()
+        for _ in range(6):
+            rig.loop.run(1.0, None if fast else (lambda now: None))
+            while (data := rig.mem.client.read()):
+                raw.append(data)
+            rig.client.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, MSG_LPN, 7_000)
+        out.append((raw, rig.airframe.read_position_velocity()))
+    assert len(out[0][0]) > 2000
+    assert out[0] == out[1]

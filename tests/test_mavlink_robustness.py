@@ -71,8 +71,8 @@ def test_garbage_does_not_change_the_trajectory_bit_for_bit() -> None:
         if i % 12 == 0:
             for r in (clean, dirty):
                 r.client.setpoint(r.setpoint)  # type: ignore[arg-type]
-        clean.step()
-        dirty.step()
+        clean.loop.step()
+        dirty.loop.step()
         trace_clean.append(clean.airframe.read_position_velocity())
         trace_dirty.append(dirty.airframe.read_position_velocity())
     assert trace_clean == trace_dirty
@@ -167,6 +167,7 @@ def test_burst_of_100k_messages_in_5_s_then_answers_at_once() -> None:
             rig.client.setpoint(rig.setpoint)  # type: ignore[arg-type]
         rig.loop.step()
         rig.mem.client.inbox.clear()
+    rig.step()  # the last writes reach the next poll
     end = rig.position()
     assert math.dist(start, end) < 0.1
     assert rig.cmd.nav_state.px4_name == "OFFBOARD" and rig.cmd.armed
