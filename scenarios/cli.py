@@ -176,6 +176,46 @@ def _cmd_scenarios(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_baseline(args: argparse.Namespace) -> int:
+    import gymnasium as gym
+
+    import sim_bridge.envs
+    from agents.pilots import PILOTS
+    from scenarios.presets import resolve
+    from sim_bridge.envs.pilot_runner import evaluate_pilot
+
+    scenario = resolve(args.scenario)
+    kind = scenario.extra.get("env", {}).get("kind", "counter3d")
+    env: Any = gym.make(sim_bridge.envs.KIND_TO_ID[kind], scenario=scenario).unwrapped
+    if env.scenario.drones == () or env.scenario.drones[0].role != "target":
+        raise SystemExit(f"scenario {scenario.name!r} has no target drone to pursue")
+    pilot = PILOTS[args.pilot](speed_m_s=args.speed)
+    result = evaluate_pilot(env, pilot, args.episodes, args.seed)
+    if not args.json:
+        t = result["time_to_catch_s"]
+        print(f"{args.pilot} on {scenario.name}: success {result['success_rate']:.0%} over "
+              f"{args.episodes} episodes; time to catch best/median/worst "
+              f"{t['best']}/{t['median']}/{t['worst']} s")
+        print(f"outcomes {result['outcomes']}  crash categories {result['crash_categories']}")
+    emit_json(result, print_it=args.json)
+    return 0
+
+
+def _cmd_bench(args: argparse.Namespace) -> int:
+    from scenarios.bench import bench
+
+    result = bench(args.steps, args.vector_steps, args.env)
+    if not args.json:
+        for name, r in result["envs"].items():
+            print(f"{name:11s} {r['env_steps_per_s']:6.1f} steps/s ({r['drones']} drones), "
+                  f"FDM-only ceiling {r['fdm_only_steps_per_s']:6.1f} (ratio "
+                  f"{r['ratio_to_fdm_only']:.2f}), 2-proc vector "
+                  f"{r['vector_2proc_steps_per_s']:6.1f} steps/s")
+            print("            " + "  ".join(f"{k} {v:.0%}" for k, v in r["breakdown"].items()))
+    emit_json(result, print_it=args.json)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="counterdrone",
@@ -222,6 +262,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--settle", type=float, default=0.5, help="simulated seconds before render")
     p.add_argument("--json", action="store_true", help="print one JSON object as last line")
     p.set_defaults(func=_cmd_render)
+
+    p = sub.add_parser("baseline", help="fly a scripted pilot (direct, pronav) and score it")
+    p.add_argument("pilot", choices=["direct", "pronav"])
+    p.add_argument("--scenario", required=True, help="preset name or .toml path")
+    p.add_argument("--episodes", type=int, default=20)
+    p.add_argument("--speed", type=float, default=3.0, help="pursuit speed, m/s (default 3)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", action="store_true", help="print one JSON object as last line")
+    p.set_defaults(func=_cmd_baseline)
+
+    p = sub.add_parser("bench", help="environment throughput benchmark")
+    p.add_argument("--steps", type=int, default=30, help="env steps per measurement")
+    p.add_argument("--vector-steps", type=int, default=20, help="steps of the 2-process test")
+    p.add_argument("--env", action="append", choices=["Navigation", "Counter2D", "Counter3D"],
+                   help="only these environments (repeatable)")
+    p.add_argument("--json", action="store_true", help="print one JSON object as last line")
+    p.set_defaults(func=_cmd_bench)
 
     p = sub.add_parser("scenarios", help="list the scenario presets")
     p.add_argument("--json", action="store_true", help="print one JSON object as last line")

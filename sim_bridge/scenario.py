@@ -89,7 +89,8 @@ class Scenario:
     drones: tuple[DroneSpec, ...] = ()
     source: str = "<builtin>"
     extra: dict[str, Any] = field(default_factory=dict)
-    """Tables this module does not interpret (environment settings of later layers)."""
+    """Tables this module does not interpret: ``env`` (environment settings) and ``train``
+    (the thesis training case: steps, annealing, transfer source)."""
 
     def build_world(self, seed: int | None = None) -> World:
         """The world of this scenario; raises ScenarioError when a drone starts in a wall."""
@@ -104,7 +105,7 @@ HOVER = Scenario(name="hover", description="One F450 on the ground at the origin
 
 # -- loading -------------------------------------------------------------------------------
 TOP_KEYS = {"name", "description", "seed", "catch_radius_m", "geofence", "neighbourhood", "box",
-            "camera", "learner", "drone", "env"}
+            "camera", "learner", "drone", "env", "train"}
 
 
 def load_scenario(path: str | Path) -> Scenario:
@@ -160,7 +161,7 @@ def parse_scenario(data: dict[str, Any], src: str) -> Scenario:
     return Scenario(name=name, description=desc, seed=seed, catch_radius_m=catch,
                     geofence=fence, layout=layout, boxes=tuple(boxes), camera=camera,
                     learner=learner, drones=drones, source=src,
-                    extra={"env": data.get("env", {})})
+                    extra={"env": data.get("env", {}), "train": data.get("train", {})})
 
 
 def _drone(d: Any, src: str, key: str, learner: bool = False) -> DroneSpec:

@@ -1,0 +1,131 @@
+"""Throughput benchmark of the environments (``counterdrone bench``).
+
+For each environment: single-process env steps per second with random actions, the same
+drones' bare FDM ceiling (JSBSim with fixed ESC commands, measured in the same run), the
+per-part breakdown (shares of profiled time by module), and the 2-process AsyncVectorEnv
+throughput. Figures are ratios within one run: the machines are shared and noisy.
+"""
+
+from __future__ import annotations
+
+import cProfile
+import pstats
+import time
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from sim_bridge.airframe import AirframeConfig, F450Airframe
+
+BENCH_ENVS = {
+    "Navigation": ("counterdrone/Navigation-v0", "thesis/ch4-nav-1drones"),
+    "Counter2D": ("counterdrone/Counter2D-v0", "thesis/ch5-case2.1"),
+    "Counter3D": ("counterdrone/Counter3D-v0", "thesis/ch6-model1"),
+}
+
+PARTS = {
+    "physics": ("airframe.py", "jsbsim", "_jsbsim"),
+    "autopilot": ("autopilot.py", "control.py", "mixer.py", "commander.py", "lockstep.py",
+                  "frames.py"),
+    "mavlink": ("mavlink_endpoint.py", "mavlink_client.py", "pymavlink", "mavlink.py",
+                "v20", "tlog.py"),
+    "rendering": ("camera.py", "open3d", "RaycastingScene"),
+    "observation": ("observations.py", "cv2"),
+    "reward": ("rewards.py",),
+    "traffic_and_events": ("traffic.py", "events.py", "world.py"),
+}
+
+
+def _make(env_id: str, scenario: str) -> gym.Env:  # type: ignore[type-arg]
+    import sim_bridge.envs  # noqa: F401 - registers the ids
+
+    return gym.make(env_id, scenario=scenario)
+
+
+def _run(env: gym.Env, steps: int, seed: int) -> int:  # type: ignore[type-arg]
+    rng = np.random.default_rng(seed)
+    env.reset(seed=seed)
+    n = 0
+    for _ in range(steps):
+        _, _, term, trunc, _ = env.step(int(rng.integers(env.action_space.n)))  # type: ignore[attr-defined]
+        n += 1
+        if term or trunc:
+            env.reset()
+    return n
+
+
+def _fdm_only_steps_per_s(drones: int, env_steps: int, physics_hz: float = 250.0) -> float:
+    """Env steps per second the bare physics of ``drones`` F450s allows (1 s per step)."""
+    afs = [F450Airframe(AirframeConfig(start_alt_m=20.0 + i)) for i in range(drones)]
+    for af in afs:
+        af.set_motor_commands(0.416, 0.416, 0.416, 0.416)
+    n = int(physics_hz) * env_steps
+    t = time.perf_counter()
+    for _ in range(n):
+        for af in afs:
+            af.step()
+    return env_steps / (time.perf_counter() - t)
+
+
+def _breakdown(env: gym.Env, steps: int) -> dict[str, float]:  # type: ignore[type-arg]
+    prof = cProfile.Profile()
+    prof.enable()
+    _run(env, steps, 123)
+    prof.disable()
+    stats = pstats.Stats(prof)
+    totals = dict.fromkeys([*PARTS, "other"], 0.0)
+    for (filename, _line, func), (_cc, _nc, tt, _ct, _callers) in stats.stats.items():  # type: ignore[attr-defined]
+        where = f"{filename}:{func}"
+        for part, keys in PARTS.items():
+            if any(k in where for k in keys):
+                totals[part] += tt
+                break
+        else:
+            totals["other"] += tt
+    total = sum(totals.values()) or 1.0
+    return {k: v / total for k, v in totals.items()}
+
+
+def _vector_steps_per_s(env_id: str, scenario: str, steps: int) -> float:
+    vec = gym.vector.AsyncVectorEnv([lambda: _make(env_id, scenario)] * 2,
+                                    autoreset_mode=gym.vector.AutoresetMode.NEXT_STEP)
+    try:
+        vec.reset(seed=7)
+        rng = np.random.default_rng(7)
+        t = time.perf_counter()
+        for _ in range(steps):
+            vec.step(rng.integers(0, vec.single_action_space.n, size=2))  # type: ignore[attr-defined]
+        return 2 * steps / (time.perf_counter() - t)
+    finally:
+        vec.close()
+
+
+def bench(steps: int = 30, vector_steps: int = 20, only: list[str] | None = None
+          ) -> dict[str, Any]:
+    out: dict[str, Any] = {"envs": {}, "steps_per_measure": steps}
+    for name, (env_id, scenario) in BENCH_ENVS.items():
+        if only and name not in only:
+            continue
+        env = _make(env_id, scenario)
+        _run(env, 3, 0)  # warm-up
+        t = time.perf_counter()
+        n = _run(env, steps, 1)
+        sps = n / (time.perf_counter() - t)
+        unwrapped: Any = env.unwrapped
+        drones = len(unwrapped.ss.vehicles)
+        period = unwrapped.config.agent_period_s
+        fdm = _fdm_only_steps_per_s(drones, max(5, steps // 3))
+        out["envs"][name] = {
+            "env_id": env_id,
+            "scenario": scenario,
+            "drones": drones,
+            "env_steps_per_s": sps,
+            "realtime_factor": sps * period,
+            "fdm_only_steps_per_s": fdm,
+            "ratio_to_fdm_only": sps / fdm,
+            "breakdown": _breakdown(env, max(5, steps // 3)),
+            "vector_2proc_steps_per_s": _vector_steps_per_s(env_id, scenario, vector_steps),
+        }
+        env.close()
+    return out

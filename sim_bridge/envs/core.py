@@ -1,0 +1,318 @@
+"""The machinery every thesis environment shares: a scenario on a lockstep clock, the
+learner's autopilot behind a MAVLink endpoint on an in-process link, and the env as that
+endpoint's MAVLink client (a companion computer).
+
+An action becomes a SET_POSITION_TARGET_LOCAL_NED, encoded by pymavlink, carried as bytes over
+the in-memory link, decoded and validated by the endpoint exactly as over UDP, and streamed at
+10 Hz through the agent period (PX4 needs > 2 Hz). The learner's own position and attitude come
+back as LOCAL_POSITION_NED and ATTITUDE telemetry; the target's position is known "by external
+means" (thesis) and taken from the world. Nothing moves a drone but its motors.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field, fields
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink
+
+from autopilot_emulator.mavlink_client import MavClient
+from autopilot_emulator.mavlink_endpoint import Endpoint, MemoryLink
+from autopilot_emulator.messages import MAIN_OFFBOARD, PositionTarget
+from sim_bridge.events import Event
+from sim_bridge.frames import quat_from_euler, wrap_pi
+from sim_bridge.scenario import DroneSpec, Scenario
+from sim_bridge.scenario_sim import ScenarioSim
+
+SETPOINT_PERIOD_S = 0.1
+"""The env streams its setpoint at 10 Hz (MAVSDK streams at 20 Hz; PX4 needs > 2 Hz)."""
+EVENT_CHECK_STEPS = 5
+"""Physics steps between collision/catch checks (every 20 ms at 250 Hz)."""
+TELEMETRY = ("LOCAL_POSITION_NED", "ATTITUDE")
+"""Streams the env asks the autopilot for after each agent period (REQUEST_MESSAGE)."""
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    """Settings of a thesis environment; defaults are Chapter VI Model-1's."""
+
+    kind: str = "counter3d"
+    """counter3d (Ch VI/VII-3D), counter2d (Ch V/VII-2D) or navigation (Ch IV)."""
+    agent_period_s: float = 1.0
+    """Simulated time per env step, s (thesis: one second)."""
+    max_steps: int = 180
+    """Time limit in steps (truncation)."""
+    image_width: int = 256
+    """Observation image width, px."""
+    image_height: int = 144
+    """Observation image height, px."""
+    detection: bool = False
+    """Paint the target's box white on the depth image (from its ground-truth projection)."""
+    dart_circles: bool = False
+    """Draw dart-board rings in the painted box (Chapter VII DRL-2D)."""
+    detection_reward: float = 0.0
+    """Reward added while the target is detected (Chapter VII DRL-2D: +1)."""
+    attack_mode: bool = False
+    """Test-time dash: forward speed x attack_speed_factor when detected and close."""
+    attack_distance_m: float = 4.0
+    """Distance under which attack mode dashes, m."""
+    attack_speed_factor: float = 2.0
+    """Forward-speed multiplier of the dash."""
+    random_heading: bool = False
+    """Random initial heading (Chapter VI Model 8, Chapter V training)."""
+    teleport: bool = False
+    """Random start position each episode (Chapter VI Model 7)."""
+    teleport_x_range: tuple[float, float] = (-3.0, 3.0)
+    """Learner start north range for teleport, m."""
+    teleport_y_range: tuple[float, float] = (-3.0, 3.0)
+    """Learner start east range for teleport, m."""
+    target_x_range: tuple[float, float] | None = None
+    """Target start north range drawn each episode (Chapter VI: [8, 14]), m; None: fixed."""
+    forward_speed_m_s: float = 2.0
+    """Forward action speed, m/s (Ch VI: 2; Ch V: 4)."""
+    yaw_left_deg: float = 30.0
+    """Yaw-left action per step, deg."""
+    yaw_right_deg: float = 25.0
+    """Yaw-right action per step, deg (Ch VI and VII: 25; Ch V: 30)."""
+    climb_speed_m_s: float = 0.25
+    """Up/down action speed, m/s (Ch VI)."""
+    nav_dv_m_s: float = 0.5
+    """Velocity change per navigation action, m/s (Ch IV)."""
+    nav_max_speed_m_s: float = 3.0
+    """Navigation velocity limit per axis, m/s (ours)."""
+    goal: tuple[float, float] = (60.0, 0.0)
+    """Navigation goal (north, east), m (ours)."""
+    goal_radius_m: float = 2.0
+    """Navigation goal reached within this distance, m (ours)."""
+    grid_threshold_m: float = 1.0
+    """Geofence grid drawn within this distance of a wall, m (Ch VI: 1, Ch V: 4)."""
+    depth_range_m: float = 100.0
+    """Depth range mapped onto the 0-255 nearness scale, m."""
+    crop_height: int = 20
+    """Depth crop height for Ch IV/V images, px."""
+    crop_width: int = 100
+    """Depth crop width for Ch IV/V images, px."""
+
+    def __post_init__(self) -> None:
+        if self.kind not in ("counter3d", "counter2d", "navigation"):
+            raise ValueError(f"unknown env kind {self.kind!r}")
+        if self.max_steps < 1 or self.agent_period_s <= 0:
+            raise ValueError("max_steps and agent_period_s must be positive")
+        if self.image_width < 36 or self.image_height < 36:
+            # JNN: conv 4x4/4 then 3x3/2 needs at least 36 px for one output... of size 4.
+            if self.kind == "counter3d":
+                raise ValueError(f"image {self.image_width}x{self.image_height} too small for "
+                                 "the JNN (needs >= 36 x 36)")
+
+    @classmethod
+    def from_scenario(cls, scenario: Scenario, overrides: dict[str, Any]) -> EnvConfig:
+        known = {f.name for f in fields(cls)}
+        table = dict(scenario.extra.get("env", {}))
+        table.update(overrides)
+        unknown = set(table) - known
+        if unknown:
+            raise ValueError(f"{scenario.source}: env setting {sorted(unknown)[0]!r} unknown "
+                             f"(known: {sorted(known)})")
+        for k, v in list(table.items()):
+            if isinstance(v, list):
+                table[k] = tuple(v)
+        return cls(**table)
+
+
+@dataclass
+class LearnerState:
+    """The learner's state as its MAVLink telemetry reports it."""
+
+    pos: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    vel: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    roll: float = 0.0
+    pitch: float = 0.0
+    yaw: float = 0.0
+
+
+@dataclass
+class StepOutcome:
+    outcome: str | None = None
+    category: str | None = None
+    innocent: bool = False
+    events: list[Event] = field(default_factory=list)
+
+
+class MavlinkPilotEnv(gym.Env):  # type: ignore[type-arg]
+    """Base class: owns the scenario instance, the endpoint, the client and the stepping."""
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 1, "autoreset_mode": "NextStep"}
+
+    def __init__(self, scenario: Scenario, config: EnvConfig, render_mode: str | None = None
+                 ) -> None:
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode {render_mode!r} not supported (rgb_array or None)")
+        self.scenario = scenario
+        self.config = config
+        self.render_mode = render_mode
+        self.world = scenario.build_world()
+        self.ss: ScenarioSim | None = None
+        self.state = LearnerState()
+        self.steps = 0
+        self.mavlink_stats = {"sent": 0, "received": 0}
+
+    # -- episode setup --------------------------------------------------------------------
+    def _episode_scenario(self, rng: np.random.Generator) -> Scenario:
+        """Per-episode start randomisation (heading, teleport, target position)."""
+        cfg = self.config
+        sc = self.scenario
+        ls = sc.learner
+        n, e, alt = ls.start
+        yaw = ls.yaw_deg
+        if cfg.random_heading:
+            yaw = float(rng.uniform(-180.0, 180.0))
+        if cfg.teleport:
+            n = float(rng.uniform(*cfg.teleport_x_range))
+            e = float(rng.uniform(*cfg.teleport_y_range))
+        learner = dataclasses.replace(ls, start=(n, e, alt), yaw_deg=yaw)
+        drones = list(sc.drones)
+        if cfg.target_x_range is not None and drones and drones[0].role == "target":
+            t = drones[0]
+            tx = float(rng.uniform(*cfg.target_x_range))
+            drones[0] = _moved(t, tx)
+        return dataclasses.replace(sc, learner=learner, drones=tuple(drones))
+
+    def _start(self, seed: int) -> None:
+        rng = np.random.default_rng(seed)
+        scenario = self._episode_scenario(rng)
+        self.ss = ss = ScenarioSim(scenario, seed=seed, world=self.world)
+        self.endpoint = Endpoint(ss.learner.autopilot, ss.learner.airframe)
+        link = MemoryLink()
+        self.endpoint.add_link(link.vehicle, profile="onboard")
+        self.client = MavClient(link.client, target_system=ss.learner.sysid)
+        # A companion computer asks only for what it uses: every default stream off but the
+        # heartbeat; position and attitude are requested after each agent period.
+        for name in self.endpoint.links[0].interval_us:
+            if name != "HEARTBEAT":
+                msg_id = getattr(mavlink, f"MAVLINK_MSG_ID_{name}")
+                self.client.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, -1)
+        self.steps = 0
+        self._read_telemetry()
+        hold = PositionTarget.position_ned(*self.state.pos, yaw=self.state.yaw)
+        self._fly(hold, 0.3)
+        self.client.set_mode_px4(MAIN_OFFBOARD)
+        self._fly(hold, 0.2)
+        acks = [m for m in self.client.recv() if m.get_type() == "COMMAND_ACK"]
+        if not ss.learner.autopilot.commander.nav_state.name == "OFFBOARD":
+            raise RuntimeError(f"learner refused OFFBOARD at reset: {acks}")
+        self._read_telemetry()
+
+    # -- the MAVLink path -----------------------------------------------------------------
+    def _fly(self, sp: PositionTarget, seconds: float, check_events: bool = False
+             ) -> StepOutcome:
+        """Stream sp for ``seconds`` of simulated time; stop early on a learner event."""
+        ss = self.ss
+        assert ss is not None
+        sim = ss.sim
+        n = int(round(seconds * sim.physics_hz))
+        every_sp = int(round(SETPOINT_PERIOD_S * sim.physics_hz))
+        poll_every = int(round(sim.physics_hz / sim.position_hz))
+        ep = self.endpoint
+        client = self.client
+        out = StepOutcome()
+        for i in range(n):
+            now = sim.time_s
+            if i % every_sp == 0:
+                client.setpoint(sp, int(now * 1000))
+                self.mavlink_stats["sent"] += 1
+            if i % poll_every == 0:
+                ep.poll(now)
+                if now >= ep.next_telemetry_s:
+                    ep.send_telemetry(now)
+                for pilot in ss.traffic:
+                    pilot.update(now)
+            elif ss.traffic:
+                for pilot in ss.traffic:
+                    pilot.update(now)
+            sim.step()
+            if check_events and (i + 1) % EVENT_CHECK_STEPS == 0:
+                out = self._classify(ss.events())
+                if out.outcome is not None:
+                    break
+        return out
+
+    def _read_telemetry(self) -> None:
+        """REQUEST_MESSAGE for position and attitude; decode the replies."""
+        ss = self.ss
+        assert ss is not None
+        for name in TELEMETRY:
+            self.client.command(mavlink.MAV_CMD_REQUEST_MESSAGE,
+                                getattr(mavlink, f"MAVLINK_MSG_ID_{name}"))
+        self.endpoint.poll(ss.sim.time_s)
+        st = self.state
+        for m in self.client.recv():
+            self.mavlink_stats["received"] += 1
+            t = m.get_type()
+            if t == "LOCAL_POSITION_NED":
+                st.pos = (m.x, m.y, m.z)
+                st.vel = (m.vx, m.vy, m.vz)
+            elif t == "ATTITUDE":
+                st.roll, st.pitch, st.yaw = m.roll, m.pitch, m.yaw
+
+    def _classify(self, events: list[Event]) -> StepOutcome:
+        ss = self.ss
+        assert ss is not None
+        mine = [e for e in events if e.sysid == ss.learner.sysid]
+        out = StepOutcome(events=events)
+        for ev in mine:
+            if ev.kind == "catch":
+                return StepOutcome("caught", None, False, events)
+        for ev in mine:
+            if ev.kind == "collision":
+                return StepOutcome("crash", ev.category, ev.innocent, events)
+            if ev.kind == "geofence":
+                return StepOutcome("geofence", "geofence", False, events)
+        return out
+
+    # -- geometry helpers ------------------------------------------------------------------
+    def target_position(self) -> tuple[float, float, float]:
+        ss = self.ss
+        assert ss is not None and ss.target is not None
+        p = ss.target.airframe.read_position_velocity()[:3]
+        return (p[0], p[1], p[2])
+
+    def learner_truth(self) -> tuple[float, float, float]:
+        ss = self.ss
+        assert ss is not None
+        p = ss.learner.airframe.read_position_velocity()[:3]
+        return (p[0], p[1], p[2])
+
+    def learner_quat(self) -> tuple[float, float, float, float]:
+        st = self.state
+        return quat_from_euler(st.roll, st.pitch, st.yaw)
+
+    def track_angles(self, goal: tuple[float, float, float]) -> tuple[float, float]:
+        """(psi, zeta): bearing of goal relative to heading, and its elevation angle."""
+        st = self.state
+        dn, de, dd = goal[0] - st.pos[0], goal[1] - st.pos[1], goal[2] - st.pos[2]
+        psi = wrap_pi(math.atan2(de, dn) - st.yaw)
+        zeta = math.atan2(-dd, math.hypot(dn, de))
+        return psi, zeta
+
+    def render(self) -> np.ndarray | None:  # type: ignore[override]
+        if self.render_mode != "rgb_array" or self.ss is None:
+            return None
+        frame = self.ss.render(rgb=True)
+        return frame.rgb
+
+    def close(self) -> None:
+        self.ss = None
+
+
+def _moved(spec: DroneSpec, north: float) -> DroneSpec:
+    start = (north, spec.start[1], spec.start[2])
+    region = spec.region
+    if region is not None:
+        (x0, x1), y = region
+        w = (x1 - x0) / 2
+        region = ((north - w, north + w), y)
+    return dataclasses.replace(spec, start=start, region=region)

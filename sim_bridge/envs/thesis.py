@@ -1,0 +1,412 @@
+"""The three thesis environments: Counter3D (Chapter VI / VII-3D), Counter2D (Chapter V /
+VII-2D) and Navigation (Chapter IV). Each docstring is the environment's specification.
+
+Common to all: one step = ``agent_period_s`` (1 s) of simulated flight for every drone, the
+action flown by the learner's autopilot from a MAVLink setpoint (never a teleport); a crash or
+geofence violation is ``terminated``, the time limit is ``truncated``. Autoreset: gymnasium's
+default NextStep mode for vector envs. ``info`` carries ``outcome`` (caught, goal, crash,
+geofence, timeout or None), ``crash_category``, ``sim_time``, ``position`` (learner, NED),
+``target_position``, ``distance_m``, ``step``, ``step_period_s``, ``detected`` and
+``detection_source`` ("ground_truth_projection": the detector is not in the loop yet).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+
+from autopilot_emulator.messages import (
+    FRAME_BODY_NED,
+    FRAME_LOCAL_NED,
+    IGNORE_AX,
+    IGNORE_AY,
+    IGNORE_AZ,
+    IGNORE_PX,
+    IGNORE_PY,
+    IGNORE_YAW_RATE,
+    PositionTarget,
+)
+from sim_bridge.envs import observations as obs
+from sim_bridge.envs import rewards
+from sim_bridge.envs.core import EnvConfig, MavlinkPilotEnv, StepOutcome
+from sim_bridge.frames import heading_to_ned, wrap_pi
+from sim_bridge.scenario import Scenario
+
+SCALAR_LIMIT = 1000.0
+"""Bound of the scalar observations (m, m/s, rad); values are clipped into it."""
+DETECTION_SOURCE = "ground_truth_projection"
+
+
+def _scenario(scenario: str | Scenario) -> Scenario:
+    if isinstance(scenario, Scenario):
+        return scenario
+    from scenarios.presets import resolve  # presets are data shipped with the package
+
+    return resolve(scenario)
+
+
+class _ThesisEnv(MavlinkPilotEnv):
+    n_actions = 0
+    n_scalars = 0
+    default_scenario = ""
+    kind = ""
+
+    def __init__(self, scenario: str | Scenario | None = None, render_mode: str | None = None,
+                 **overrides: Any) -> None:
+        sc = _scenario(scenario or self.default_scenario)
+        cfg = EnvConfig.from_scenario(sc, overrides)
+        if cfg.kind != self.kind:
+            raise ValueError(f"scenario {sc.name!r} is a {cfg.kind} scenario, not {self.kind}")
+        super().__init__(sc, cfg, render_mode)
+        self.action_space = spaces.Discrete(self.n_actions)
+        self.observation_space = spaces.Dict({
+            "image": spaces.Box(0, 255, self.image_shape(), np.uint8),
+            "scalars": spaces.Box(-SCALAR_LIMIT, SCALAR_LIMIT, (self.n_scalars,), np.float32),
+        })
+        self._dist = 0.0
+        self._detected = False
+
+    def image_shape(self) -> tuple[int, int]:
+        raise NotImplementedError
+
+    # -- gymnasium API --------------------------------------------------------------------
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None
+              ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        super().reset(seed=seed)
+        episode_seed = int(self.np_random.integers(0, 2**31 - 1))
+        self._start(episode_seed)
+        self._dist = self._goal_distance()
+        observation = self._observe()
+        return observation, self._info(StepOutcome())
+
+    def step(self, action: Any) -> tuple[dict[str, np.ndarray], float, bool, bool,
+                                         dict[str, Any]]:
+        if self.ss is None:
+            raise RuntimeError("step() before reset()")
+        if not self.action_space.contains(action):
+            raise ValueError(f"action {action!r} outside {self.action_space}")
+        a = int(action)
+        sp = self._setpoint(a)
+        out = self._fly(sp, self.config.agent_period_s, check_events=True)
+        self._read_telemetry()
+        self.steps += 1
+        dist = self._goal_distance()
+        if out.outcome is None and self._reached():
+            out.outcome = "goal"
+        observation = self._observe()
+        reward = self._reward(out, dist)
+        self._dist = dist
+        terminated = out.outcome is not None
+        truncated = not terminated and self.steps >= self.config.max_steps
+        if truncated:
+            out.outcome = "timeout"
+        return observation, float(reward), terminated, truncated, self._info(out)
+
+    # -- pieces ---------------------------------------------------------------------------
+    def _goal_distance(self) -> float:
+        return math.dist(self.learner_truth(), self.target_position())
+
+    def _reached(self) -> bool:
+        return False
+
+    def _info(self, out: StepOutcome) -> dict[str, Any]:
+        assert self.ss is not None
+        return {
+            "outcome": out.outcome,
+            "crash_category": out.category,
+            "innocent_collision": out.innocent,
+            "sim_time": self.ss.time_s,
+            "step": self.steps,
+            "step_period_s": self.config.agent_period_s,
+            "position": self.learner_truth(),
+            "target_position": self.target_position(),
+            "distance_m": self._goal_distance(),
+            "detected": self._detected,
+            "detection_source": DETECTION_SOURCE,
+        }
+
+    def _depth(self) -> np.ndarray:
+        assert self.ss is not None
+        frame = self.ss.render(rgb=False)
+        return obs.depth_to_nearness(frame.depth_m, self.config.depth_range_m)
+
+    def _detect_box(self) -> tuple[int, int, int, int] | None:
+        """The target's box in the camera image from its ground-truth projection."""
+        assert self.ss is not None
+        box = obs.projected_box(self.ss.camera, self.target_position(), self.learner_truth(),
+                                self.learner_quat())
+        self._detected = box is not None
+        return box
+
+    def _wall_distances(self) -> tuple[float, ...]:
+        return self.world.geofence.distances(*self.state.pos)
+
+    def _scalars(self, values: list[float]) -> np.ndarray:
+        return np.clip(np.array(values, np.float32), -SCALAR_LIMIT, SCALAR_LIMIT)
+
+    def _setpoint(self, action: int) -> PositionTarget:
+        raise NotImplementedError
+
+    def _observe(self) -> dict[str, np.ndarray]:
+        raise NotImplementedError
+
+    def _reward(self, out: StepOutcome, dist: float) -> float:
+        raise NotImplementedError
+
+
+def _hold_alt_velocity(vn: float, ve: float, down: float, yaw: float) -> PositionTarget:
+    """LOCAL_NED velocity north/east at a fixed altitude (position z) and yaw."""
+    mask = IGNORE_PX | IGNORE_PY | IGNORE_AX | IGNORE_AY | IGNORE_AZ | IGNORE_YAW_RATE | 0x20
+    return PositionTarget(FRAME_LOCAL_NED, mask, 0.0, 0.0, down, vn, ve, 0.0, yaw=yaw)
+
+
+class Counter3DEnv(_ThesisEnv):
+    """Counter a drone in 3D (thesis Chapter VI; Chapter VII DRL-3D).
+
+    Actions (Discrete 5), each flown for one agent period through the autopilot:
+
+    | # | action | setpoint |
+    |---|---|---|
+    | 0 | forward | BODY_NED velocity ``forward_speed_m_s`` (2 m/s), yaw rate 0 |
+    | 1 | yaw left | hover, yaw setpoint heading - ``yaw_left_deg`` (30 deg) |
+    | 2 | yaw right | hover, yaw setpoint heading + ``yaw_right_deg`` (25 deg) |
+    | 3 | down | LOCAL_NED velocity +z ``climb_speed_m_s`` (0.25 m/s) |
+    | 4 | up | LOCAL_NED velocity -z 0.25 m/s |
+
+    Observation ``Dict``:
+    - ``image``: uint8 (H, W) nearness of the front depth camera (255 near, 0 at
+      ``depth_range_m`` or sky); 256 x 144 without detection, 84 x 84 with ``detection``
+      (then the target's projected box is painted white). A white grid when within
+      ``grid_threshold_m`` (1 m) of a wall, white bands on top / at the bottom near the
+      ceiling / the ground.
+    - ``scalars``: float32 [dx, dy, dz, dt]: target minus learner position (NED, m), and the
+      Euclidean distance (m); clipped to +-1000.
+
+    Reward: +100 on catch; otherwise -k - delta_distance with k = 1, 2, 3, 4 for steps
+    0-49, 50-99, 100-149, 150+ (delta > 0 when moving away). No crash penalty; minimum return
+    about -420 over the 180-step limit. Chapter VII adds ``detection_reward``.
+
+    Start: learner hovering at the scenario start (random heading / teleport when set), in
+    OFFBOARD; target hovering (or random-walking) ``target_x_range`` ahead.
+    Termination: catch (centre distance <= catch radius), collision (any category, ground
+    included), geofence. Truncation: ``max_steps`` (180).
+    """
+
+    n_actions = 5
+    n_scalars = 4
+    default_scenario = "thesis/ch6-model1"
+    kind = "counter3d"
+
+    def image_shape(self) -> tuple[int, int]:
+        return (self.config.image_height, self.config.image_width)
+
+    def _setpoint(self, action: int) -> PositionTarget:
+        cfg = self.config
+        yaw = self.state.yaw
+        if action == 0:
+            speed = cfg.forward_speed_m_s
+            if cfg.attack_mode and self._detected and self._dist < cfg.attack_distance_m:
+                speed *= cfg.attack_speed_factor
+            return PositionTarget.velocity_body(speed, 0.0, 0.0, yaw_rate=0.0)
+        if action == 1:
+            return PositionTarget.velocity_ned(0.0, 0.0, 0.0,
+                                               yaw=wrap_pi(yaw - math.radians(cfg.yaw_left_deg)))
+        if action == 2:
+            return PositionTarget.velocity_ned(0.0, 0.0, 0.0,
+                                               yaw=wrap_pi(yaw + math.radians(cfg.yaw_right_deg)))
+        vz = cfg.climb_speed_m_s if action == 3 else -cfg.climb_speed_m_s
+        return PositionTarget.velocity_ned(0.0, 0.0, vz, yaw=yaw)
+
+    def _observe(self) -> dict[str, np.ndarray]:
+        cfg = self.config
+        img = self._depth()
+        src_wh = (img.shape[1], img.shape[0])
+        box = self._detect_box()
+        if (cfg.image_width, cfg.image_height) != src_wh:
+            img = obs.resize(img, cfg.image_width, cfg.image_height)
+        if cfg.detection and box is not None:
+            img = obs.paint_box(img, obs.scale_box(box, src_wh, (cfg.image_width,
+                                                                 cfg.image_height)),
+                                cfg.dart_circles)
+        d = self._wall_distances()
+        img = obs.draw_geofence_grid(img, min(d[:4]), cfg.grid_threshold_m, top_m=d[5],
+                                     bottom_m=-self.state.pos[2])
+        t = self.target_position()
+        p = self.state.pos
+        dx, dy, dz = t[0] - p[0], t[1] - p[1], t[2] - p[2]
+        return {"image": img, "scalars": self._scalars([dx, dy, dz, math.sqrt(
+            dx * dx + dy * dy + dz * dz)])}
+
+    def _reward(self, out: StepOutcome, dist: float) -> float:
+        r = rewards.reward_ch6(self.steps - 1, self._dist, dist, out.outcome == "caught")
+        if self._detected and out.outcome != "caught":
+            r += self.config.detection_reward
+        return r
+
+
+class Counter2DEnv(_ThesisEnv):
+    """Counter a drone in 2D at fixed altitude (thesis Chapter V; Chapter VII DRL-2D).
+
+    Actions (Discrete 3), flown at the start altitude (position z held):
+
+    | # | action | setpoint |
+    |---|---|---|
+    | 0 | forward | LOCAL_NED velocity ``forward_speed_m_s`` (4 m/s) along the heading |
+    | 1 | yaw left | hover, yaw - ``yaw_left_deg`` (30 deg per 1 s step = 30 deg/s) |
+    | 2 | yaw right | hover, yaw + ``yaw_right_deg`` (30 deg; Chapter VII: 25) |
+
+    Observation ``Dict``:
+    - ``image``: uint8 (30, 100): bottom 20 rows the central 20 x 100 crop of the 256 x 144
+      nearness image; top 10 rows white but for a 3 x 10 black bar whose column is linear in
+      the track angle (column 0 at -180 deg, 48-49 at 0, 97 at +180). Within
+      ``grid_threshold_m`` (4 m) of a wall a white grid, thicker when closer. With
+      ``detection`` the target's box is painted on the depth part (dart circles in Ch VII).
+    - ``scalars``: float32 [vx, vy, dx, dy, dt, psi, zeta, dg_xmin, dg_xmax, dg_ymin,
+      dg_ymax]: learner velocity (m/s), target offset and distance (m), track angle psi
+      (bearing to target minus heading, rad, [-pi, pi]), elevation angle zeta (rad), distances
+      to the four geofence walls (m).
+
+    Reward: +100 catch; -100 collision or geofence; otherwise -1 + (reduction of distance) +
+    track bonus ``1 - |psi| / pi`` (+ ``detection_reward`` when detected, Chapter VII).
+    Start: learner hovering at the scenario start with random heading when set; target and
+    random drone random-walking in their regions (<= 1 m per step).
+    Termination: catch, collision, geofence. Truncation: ``max_steps``.
+    """
+
+    n_actions = 3
+    n_scalars = 11
+    default_scenario = "thesis/ch5-baseline"
+    kind = "counter2d"
+
+    def image_shape(self) -> tuple[int, int]:
+        return (self.config.crop_height + 10, self.config.crop_width)
+
+    def _setpoint(self, action: int) -> PositionTarget:
+        cfg = self.config
+        yaw = self.state.yaw
+        alt_down = -self.scenario.learner.start[2]
+        if action == 0:
+            speed = cfg.forward_speed_m_s
+            if cfg.attack_mode and self._detected and self._dist < cfg.attack_distance_m:
+                speed *= cfg.attack_speed_factor
+            vn, ve = heading_to_ned(speed, 0.0, yaw)
+            return _hold_alt_velocity(vn, ve, alt_down, yaw)
+        delta = -cfg.yaw_left_deg if action == 1 else cfg.yaw_right_deg
+        return _hold_alt_velocity(0.0, 0.0, alt_down, wrap_pi(yaw + math.radians(delta)))
+
+    def _observe(self) -> dict[str, np.ndarray]:
+        cfg = self.config
+        full = self._depth()
+        box = self._detect_box()
+        if cfg.detection and box is not None:
+            full = obs.paint_box(full, box, cfg.dart_circles)
+        crop = obs.center_crop(full, cfg.crop_height, cfg.crop_width)
+        t = self.target_position()
+        psi, zeta = self.track_angles(t)
+        img = np.vstack([obs.track_angle_bar(cfg.crop_width, psi), crop])
+        d = self._wall_distances()
+        img = obs.draw_geofence_grid(img, min(d[:4]), cfg.grid_threshold_m)
+        p, v = self.state.pos, self.state.vel
+        dx, dy = t[0] - p[0], t[1] - p[1]
+        return {"image": img, "scalars": self._scalars(
+            [v[0], v[1], dx, dy, math.hypot(dx, dy), psi, zeta, d[0], d[1], d[2], d[3]])}
+
+    def _reward(self, out: StepOutcome, dist: float) -> float:
+        psi, _ = self.track_angles(self.target_position())
+        return rewards.reward_ch5(self._dist, dist, psi, out.outcome, self._detected,
+                                  self.config.detection_reward)
+
+
+class NavigationEnv(_ThesisEnv):
+    """Navigation and obstacle avoidance to a goal (thesis Chapter IV).
+
+    Actions (Discrete 5) change the commanded velocity (LOCAL_NED, fixed altitude and
+    heading), flown for one agent period:
+
+    | # | action |
+    |---|---|
+    | 0 | vx + ``nav_dv_m_s`` (0.5 m/s) |
+    | 1 | vx - 0.5 m/s |
+    | 2 | vy + 0.5 m/s |
+    | 3 | vy - 0.5 m/s |
+    | 4 | keep the current velocity |
+
+    (each component limited to +-``nav_max_speed_m_s``).
+
+    Observation ``Dict``:
+    - ``image``: uint8 (20, 100), the central crop of the 256 x 144 nearness image.
+    - ``scalars``: float32 [vx, vy, dx, dy, dt, dg_xmin, dg_xmax, dg_ymin, dg_ymax, yaw_rel]:
+      commanded velocity (m/s), goal offset and distance (m), geofence distances (m), heading
+      relative to the start (rad).
+
+    Reward: +100 goal (within ``goal_radius_m``); -100 collision or geofence; -10 for an
+    innocent collision (a random drone hits the learner from outside its camera view);
+    otherwise -1 + reduction of the distance to the goal.
+    Start: learner hovering at the scenario start facing +x (random heading when set);
+    random drones walking along the road.
+    Termination: goal, any collision, geofence. Truncation: ``max_steps``.
+    """
+
+    n_actions = 5
+    n_scalars = 10
+    default_scenario = "thesis/ch4-nav-1drones"
+    kind = "navigation"
+
+    def image_shape(self) -> tuple[int, int]:
+        return (self.config.crop_height, self.config.crop_width)
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None
+              ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        self._cmd_vel = [0.0, 0.0]
+        out = super().reset(seed=seed, options=options)
+        self._yaw0 = self.state.yaw
+        return out
+
+    def target_position(self) -> tuple[float, float, float]:
+        g = self.config.goal
+        return (g[0], g[1], -self.scenario.learner.start[2])
+
+    def _reached(self) -> bool:
+        p = self.learner_truth()
+        g = self.config.goal
+        return math.hypot(p[0] - g[0], p[1] - g[1]) <= self.config.goal_radius_m
+
+    def _goal_distance(self) -> float:
+        p = self.learner_truth()
+        g = self.config.goal
+        return math.hypot(p[0] - g[0], p[1] - g[1])
+
+    def _setpoint(self, action: int) -> PositionTarget:
+        cfg = self.config
+        dv = cfg.nav_dv_m_s
+        lim = cfg.nav_max_speed_m_s
+        axis, sign = {0: (0, 1.0), 1: (0, -1.0), 2: (1, 1.0), 3: (1, -1.0)}.get(action, (0, 0.0))
+        self._cmd_vel[axis] = min(max(self._cmd_vel[axis] + sign * dv, -lim), lim)
+        return _hold_alt_velocity(self._cmd_vel[0], self._cmd_vel[1],
+                                  -self.scenario.learner.start[2], self._yaw0)
+
+    def _observe(self) -> dict[str, np.ndarray]:
+        cfg = self.config
+        crop = obs.center_crop(self._depth(), cfg.crop_height, cfg.crop_width)
+        p = self.state.pos
+        g = cfg.goal
+        dx, dy = g[0] - p[0], g[1] - p[1]
+        d = self._wall_distances()
+        yaw_rel = wrap_pi(self.state.yaw - getattr(self, "_yaw0", self.state.yaw))
+        return {"image": crop, "scalars": self._scalars(
+            [self._cmd_vel[0], self._cmd_vel[1], dx, dy, math.hypot(dx, dy), d[0], d[1], d[2],
+             d[3], yaw_rel])}
+
+    def _reward(self, out: StepOutcome, dist: float) -> float:
+        return rewards.reward_ch4(self._dist, dist, out.outcome, out.innocent)
+
+    def _info(self, out: StepOutcome) -> dict[str, Any]:
+        info = super()._info(out)
+        info["goal"] = self.config.goal
+        return info
+
+
+__all__ = ["Counter2DEnv", "Counter3DEnv", "NavigationEnv", "FRAME_BODY_NED"]

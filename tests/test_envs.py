@@ -1,0 +1,219 @@
+"""Gymnasium environments: API conformance, determinism, observation and reward pieces,
+scripted baselines, bad configuration."""
+
+import math
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+import sim_bridge.envs
+from agents.pilots import DirectPursuit, ProportionalNavigation
+from scenarios import thesis_presets
+from scenarios.presets import preset_names
+from sim_bridge.envs import observations as obs
+from sim_bridge.envs import rewards
+from sim_bridge.envs.pilot_runner import evaluate_pilot
+from sim_bridge.scenario import ScenarioError
+
+THESIS = [n for n in preset_names() if n.startswith("thesis/")]
+REQUIRED = (["thesis/ch4-nav-0drones", "thesis/ch4-nav-1drones", "thesis/ch4-nav-2drones",
+             "thesis/ch5-baseline"] + [f"thesis/ch5-case{c}" for c in
+                                       ("1.1", "1.2", "1.3", "1.4", "2.1", "2.2")]
+            + [f"thesis/ch6-model{m}" for m in range(1, 10)]
+            + ["thesis/ch7-2d-stationary", "thesis/ch7-2d-moving", "thesis/ch7-3d-stationary",
+               "thesis/ch7-3d-moving", "thesis/ch7-3d-obstacle"])
+
+
+def _make(name):
+    from scenarios.presets import resolve
+
+    sc = resolve(name)
+    return gym.make(sim_bridge.envs.KIND_TO_ID[sc.extra["env"]["kind"]], scenario=sc,
+                    max_steps=12)
+
+
+def test_every_thesis_preset_exists():
+    assert sorted(REQUIRED) == sorted(THESIS)
+
+
+def test_preset_files_match_their_generator():
+    for p in thesis_presets.presets():
+        path = thesis_presets.OUT / (p["name"].split("/", 1)[1] + ".toml")
+        assert path.read_text() == thesis_presets.render(p), path
+
+
+@pytest.mark.parametrize("name", REQUIRED)
+def test_check_env(name):
+    env = _make(name)
+    check_env(env.unwrapped, skip_render_check=True)
+    env.close()
+
+
+def test_spaces_of_each_environment():
+    e3 = _make("thesis/ch6-model1")
+    assert e3.observation_space["image"].shape == (144, 256)
+    assert e3.observation_space["scalars"].shape == (4,)
+    assert e3.action_space.n == 5
+    assert _make("thesis/ch6-model2").observation_space["image"].shape == (84, 84)
+    e2 = _make("thesis/ch5-baseline")
+    assert e2.observation_space["image"].shape == (30, 100)
+    assert e2.observation_space["scalars"].shape == (11,) and e2.action_space.n == 3
+    en = _make("thesis/ch4-nav-2drones")
+    assert en.observation_space["image"].shape == (20, 100)
+    assert en.observation_space["scalars"].shape == (10,) and en.action_space.n == 5
+
+
+def test_same_seed_same_episode():
+    def run():
+        env = _make("thesis/ch7-3d-moving")
+        o, _ = env.reset(seed=11)
+        trace = [o["scalars"].copy()]
+        for a in [0, 0, 1, 0, 3, 0, 2, 0]:
+            o, r, te, tr, info = env.step(a)
+            trace.append(np.append(o["scalars"], [r, info["sim_time"]]))
+            if te or tr:
+                break
+        return np.concatenate(trace), o["image"]
+
+    (a, ia), (b, ib) = run(), run()
+    assert np.array_equal(a, b) and np.array_equal(ia, ib)
+
+
+def test_actions_fly_through_mavlink():
+    env = _make("thesis/ch6-model1").unwrapped
+    env.reset(seed=3)
+    p0 = env.learner_truth()
+    sent = env.mavlink_stats["sent"]
+    _, _, _, _, info = env.step(0)  # forward 2 m/s for 1 s
+    p1 = info["position"]
+    yaw = env.state.yaw
+    moved = (p1[0] - p0[0]) * math.cos(yaw) + (p1[1] - p0[1]) * math.sin(yaw)
+    assert 1.0 < moved < 2.2
+    assert env.mavlink_stats["sent"] - sent == 10  # 10 Hz stream over the 1 s step
+    assert env.endpoint.handled.get("SET_POSITION_TARGET_LOCAL_NED", 0) >= 10
+    yaw0 = env.state.yaw
+    env.step(1)  # yaw left 30 deg
+    assert math.degrees(obs_wrap(env.state.yaw - yaw0)) == pytest.approx(-30.0, abs=3.0)
+    z0 = env.state.pos[2]
+    env.step(4)  # up 0.25 m/s
+    assert z0 - env.state.pos[2] == pytest.approx(0.25, abs=0.1)
+
+
+def obs_wrap(a):
+    return (a + math.pi) % (2 * math.pi) - math.pi
+
+
+def test_action_out_of_range_rejected():
+    env = _make("thesis/ch6-model1")
+    env.reset(seed=0)
+    for bad in (5, -1, 2.5, "forward"):
+        with pytest.raises(ValueError):
+            env.unwrapped.step(bad)
+
+
+def test_bad_configuration():
+    with pytest.raises(ScenarioError):
+        gym.make("counterdrone/Counter3D-v0", scenario="thesis/no-such-model")
+    with pytest.raises(ValueError, match="too small"):
+        gym.make("counterdrone/Counter3D-v0", image_width=20, image_height=20)
+    with pytest.raises(ValueError, match="unknown"):
+        gym.make("counterdrone/Counter3D-v0", not_a_setting=1)
+    with pytest.raises(ValueError, match="counter2d"):
+        gym.make("counterdrone/Counter3D-v0", scenario="thesis/ch5-baseline")
+
+
+def test_vector_env_two_processes():
+    vec = gym.vector.AsyncVectorEnv([lambda: _make("thesis/ch6-model2")] * 2,
+                                    autoreset_mode=gym.vector.AutoresetMode.NEXT_STEP)
+    o, _ = vec.reset(seed=5)
+    assert o["image"].shape == (2, 84, 84)
+    for _ in range(3):
+        o, r, te, tr, info = vec.step(np.array([0, 1]))
+    assert r.shape == (2,) and o["scalars"].shape == (2, 4)
+    vec.close()
+
+
+# -- observation pieces --------------------------------------------------------------------
+def test_track_angle_bar_pixels():
+    bar = obs.track_angle_bar(100, 0.0)
+    assert bar.shape == (10, 100)
+    black = np.nonzero(bar[0] == 0)[0]
+    assert list(black) == [48, 49, 50]  # centred for zero deviation
+    assert (bar[:, :48] == 255).all() and (bar[:, 51:] == 255).all()
+    assert list(np.nonzero(obs.track_angle_bar(100, -math.pi)[0] == 0)[0]) == [0, 1, 2]
+    assert list(np.nonzero(obs.track_angle_bar(100, math.pi)[0] == 0)[0]) == [97, 98, 99]
+    assert obs.bar_column(100, math.pi / 2) == 73  # round(0.75 * 97)
+
+
+def test_geofence_grid_pixels():
+    img = np.zeros((30, 100), np.uint8)
+    assert (obs.draw_geofence_grid(img, 5.0, 4.0) == 0).all()  # beyond the threshold
+    near = obs.draw_geofence_grid(img, 3.0, 4.0)
+    nearer = obs.draw_geofence_grid(img, 0.2, 4.0)
+    assert near[:, 5].all() and near[15, :].all()  # grid lines at x=5, y=15
+    assert (nearer == 255).sum() > (near == 255).sum()  # thicker when closer
+    top = obs.draw_geofence_grid(img, 9.0, 1.0, top_m=0.5)
+    assert (top[:2] == 255).all() and (top[10:] == 0).all()
+
+
+def test_depth_nearness_and_box():
+    d = np.array([[0.0, 50.0, 100.0, 300.0]], np.float32)
+    assert obs.depth_to_nearness(d, 100.0).tolist() == [[255, 128, 0, 0]]
+    img = obs.paint_box(np.zeros((84, 84), np.uint8), (10, 20, 15, 30))
+    assert (img[20:30, 10:15] == 255).all() and img.sum() == 255 * 50
+    assert obs.scale_box((128, 72, 132, 76), (256, 144), (84, 84)) == (42, 42, 44, 45)
+
+
+# -- rewards -------------------------------------------------------------------------------
+def test_ch6_reward_values_and_minimum_return():
+    assert rewards.reward_ch6(0, 10.0, 9.0, False) == -1.0 + 1.0
+    assert rewards.reward_ch6(60, 10.0, 10.5, False) == -2.0 - 0.5
+    assert rewards.reward_ch6(120, 5.0, 5.0, True) == 100.0
+    assert [rewards.ch6_step_penalty(s) for s in (0, 49, 50, 99, 100, 150, 179)] == \
+        [1, 1, 2, 2, 3, 4, 4]
+    worst = sum(rewards.reward_ch6(s, 10.0, 10.0, False) for s in range(180))
+    assert worst == -420.0
+
+
+def test_ch5_and_ch4_reward_values():
+    assert rewards.reward_ch5(20.0, 18.0, 0.0, None) == pytest.approx(-1 + 2 + 1)
+    assert rewards.reward_ch5(20.0, 18.0, math.pi, None) == pytest.approx(-1 + 2 + 0)
+    assert rewards.reward_ch5(20.0, 18.0, math.pi / 2, None, True, 1.0) == pytest.approx(2.5)
+    assert rewards.reward_ch5(1.0, 0.5, 0.0, "caught") == 100.0
+    assert rewards.reward_ch5(1.0, 0.5, 0.0, "geofence") == -100.0
+    assert rewards.reward_ch4(30.0, 29.5, None, False) == pytest.approx(-0.5)
+    assert rewards.reward_ch4(30.0, 29.5, "crash", True) == -10.0
+    assert rewards.reward_ch4(30.0, 29.5, "crash", False) == -100.0
+    assert rewards.reward_ch4(3.0, 1.0, "goal", False) == 100.0
+
+
+def test_env_rewards_follow_the_functions():
+    env = _make("thesis/ch6-model1").unwrapped
+    env.reset(seed=2)
+    d0 = env._goal_distance()
+    _, r, te, _, info = env.step(0)
+    assert not te
+    assert r == pytest.approx(-1.0 - (info["distance_m"] - d0), abs=1e-9)
+
+
+# -- scripted baselines (thesis Table VII-3 / VII-4) ----------------------------------------
+def test_direct_method_catches_a_stationary_target():
+    env = gym.make("counterdrone/Counter3D-v0", scenario="thesis/ch7-3d-stationary").unwrapped
+    res = evaluate_pilot(env, DirectPursuit(), 20)
+    assert res["success_rate"] >= 0.95
+    assert res["time_to_catch_s"]["best"] <= 2 * 4.3
+
+
+def test_direct_method_crashes_into_the_obstacle_drone():
+    env = gym.make("counterdrone/Counter3D-v0", scenario="thesis/ch7-3d-obstacle").unwrapped
+    res = evaluate_pilot(env, DirectPursuit(), 5)
+    assert res["success_rate"] == 0.0
+    assert res["crash_categories"] == {"drone": 5}
+
+
+def test_pronav_catches_a_moving_target():
+    env = gym.make("counterdrone/Counter3D-v0", scenario="thesis/ch7-3d-moving").unwrapped
+    res = evaluate_pilot(env, ProportionalNavigation(), 5)
+    assert res["success_rate"] == 1.0
