@@ -43,43 +43,66 @@ class Event:
     detail: str = ""
 
 
-def check_events(world: World, vehicles: list[Vehicle], learner: Vehicle,
-                 target: Vehicle | None, catch_radius_m: float, now: float,
-                 camera: PinholeCamera | None = None, expect_flight: bool = True
-                 ) -> list[Event]:
-    """All events of this instant, learner's first."""
-    events: list[Event] = []
-    pos = {v.sysid: v.airframe.read_position_velocity()[:3] for v in vehicles}
-    lp = pos[learner.sysid]
-    if target is not None and math.dist(lp, pos[target.sysid]) <= catch_radius_m:
-        events.append(Event("catch", "target", learner.sysid, lp, now, target.sysid))
-    pts = np.array([pos[v.sysid] for v in vehicles])
-    dist, cats = world.nearest_obstacle(pts)
-    for v, d, c in zip(vehicles, dist, cats, strict=True):
-        p = pos[v.sysid]
-        if d < DRONE_RADIUS_M:
-            events.append(Event("collision", c, v.sysid, p, now, detail=f"{d:.2f} m"))
-        crash = v.airframe.crashed
-        if crash is not None:
-            events.append(Event("collision", "ground", v.sysid, p, now, detail=crash))
-        elif expect_flight and v.airframe.on_ground() and v.autopilot.commander.took_off:
-            events.append(Event("collision", "ground", v.sysid, p, now, detail="ground contact"))
-        wall = world.geofence.violation(*p)
-        if wall is not None:
-            events.append(Event("geofence", "geofence", v.sysid, p, now, detail=wall))
-    for i, a in enumerate(vehicles):
-        for b in vehicles[i + 1:]:
-            if math.dist(pos[a.sysid], pos[b.sysid]) >= 2.0 * DRONE_RADIUS_M:
-                continue
-            if target is not None and {a.sysid, b.sysid} == {learner.sysid, target.sysid}:
-                continue  # touching the target is the catch
-            for me, other in ((a, b), (b, a)):
-                innocent = False
-                if me is learner and camera is not None:
-                    roll, pitch, yaw = learner.airframe.read_euler()
-                    innocent = not camera.in_view(pos[other.sysid], lp,
-                                                  quat_from_euler(roll, pitch, yaw))
-                events.append(Event("collision", "drone", me.sysid, pos[me.sysid], now,
-                                    other.sysid, innocent))
-    events.sort(key=lambda ev: ev.sysid != learner.sysid)
-    return events
+MAX_SPEED_M_S = 40.0
+"""Upper bound on any drone's speed, used to skip obstacle-distance queries while a drone
+provably cannot have reached an obstacle since the last query (an F450 tops out near 20 m/s,
+free fall from the 40 m ceiling reaches 28 m/s)."""
+
+
+class EventMonitor:
+    """Checks events; remembers, per drone, until when no static obstacle can be within reach
+    (distance at the last query minus the radius, over MAX_SPEED_M_S): the exact mesh query
+    runs only when a drone may be near something."""
+
+    def __init__(self, world: World) -> None:
+        self.world = world
+        self._safe_until: dict[int, float] = {}
+        self.queries = 0
+
+    def check(self, vehicles: list[Vehicle], learner: Vehicle, target: Vehicle | None,
+              catch_radius_m: float, now: float, camera: PinholeCamera | None = None,
+              expect_flight: bool = True) -> list[Event]:
+        """All events of this instant, learner's first."""
+        world = self.world
+        events: list[Event] = []
+        pos = {v.sysid: v.airframe.read_position_velocity()[:3] for v in vehicles}
+        lp = pos[learner.sysid]
+        if target is not None and math.dist(lp, pos[target.sysid]) <= catch_radius_m:
+            events.append(Event("catch", "target", learner.sysid, lp, now, target.sysid))
+        due = [v for v in vehicles if now >= self._safe_until.get(v.sysid, -math.inf)]
+        if due:
+            self.queries += 1
+            dist, cats = world.nearest_obstacle(np.array([pos[v.sysid] for v in due]))
+            for v, d, c in zip(due, dist, cats, strict=True):
+                if d < DRONE_RADIUS_M:
+                    events.append(Event("collision", c, v.sysid, pos[v.sysid], now,
+                                        detail=f"{d:.2f} m"))
+                else:
+                    self._safe_until[v.sysid] = now + (d - DRONE_RADIUS_M) / MAX_SPEED_M_S
+        for v in vehicles:
+            p = pos[v.sysid]
+            crash = v.airframe.crashed
+            if crash is not None:
+                events.append(Event("collision", "ground", v.sysid, p, now, detail=crash))
+            elif expect_flight and v.airframe.on_ground() and v.autopilot.commander.took_off:
+                events.append(Event("collision", "ground", v.sysid, p, now,
+                                    detail="ground contact"))
+            wall = world.geofence.violation(*p)
+            if wall is not None:
+                events.append(Event("geofence", "geofence", v.sysid, p, now, detail=wall))
+        for i, a in enumerate(vehicles):
+            for b in vehicles[i + 1:]:
+                if math.dist(pos[a.sysid], pos[b.sysid]) >= 2.0 * DRONE_RADIUS_M:
+                    continue
+                if target is not None and {a.sysid, b.sysid} == {learner.sysid, target.sysid}:
+                    continue  # touching the target is the catch
+                for me, other in ((a, b), (b, a)):
+                    innocent = False
+                    if me is learner and camera is not None:
+                        roll, pitch, yaw = learner.airframe.read_euler()
+                        innocent = not camera.in_view(pos[other.sysid], lp,
+                                                      quat_from_euler(roll, pitch, yaw))
+                    events.append(Event("collision", "drone", me.sysid, pos[me.sysid], now,
+                                        other.sysid, innocent))
+        events.sort(key=lambda ev: ev.sysid != learner.sysid)
+        return events

@@ -10,7 +10,7 @@ import numpy as np
 
 from sim_bridge.airframe import AirframeConfig
 from sim_bridge.camera import Frame, PinholeCamera
-from sim_bridge.events import Event, check_events
+from sim_bridge.events import Event, EventMonitor
 from sim_bridge.frames import Quat, quat_from_euler
 from sim_bridge.lockstep import LockstepSim, Vehicle
 from sim_bridge.scenario import DroneSpec, Scenario
@@ -44,6 +44,7 @@ class ScenarioSim:
             if spec.role == "target" and self.target is None:
                 self.target = v
         self.camera = PinholeCamera(scenario.camera)
+        self.monitor = EventMonitor(self.world)
 
     @property
     def time_s(self) -> float:
@@ -64,9 +65,8 @@ class ScenarioSim:
             self.step()
 
     def events(self) -> list[Event]:
-        return check_events(self.world, self.sim.vehicles, self.learner, self.target,
-                            self.scenario.catch_radius_m, self.sim.time_s, self.camera,
-                            expect_flight=True)
+        return self.monitor.check(self.sim.vehicles, self.learner, self.target,
+                                  self.scenario.catch_radius_m, self.sim.time_s, self.camera)
 
     @staticmethod
     def pose(v: Vehicle) -> tuple[tuple[float, float, float], Quat]:
