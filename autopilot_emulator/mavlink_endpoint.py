@@ -17,6 +17,7 @@ rate-limited STATUSTEXT messages.
 from __future__ import annotations
 
 import math
+import socket
 import struct
 from collections import deque
 from collections.abc import Callable, Iterable
@@ -116,6 +117,8 @@ STATUSTEXT_QUEUE_MAX = 100
 """STATUSTEXT messages waiting at most; older ones are dropped (and counted) beyond this."""
 REJECT_REPORT_PERIOD_S = 1.0
 """Bad-input summaries (STATUSTEXT) go out at most this often."""
+UDP_RCVBUF_BYTES = 1 << 20
+"""Socket receive buffer asked for: holds a 20,000 datagram/s burst between two polls."""
 MAX_CHUNKS_PER_POLL = 1024
 """Datagrams read per link per poll at most, so a flood cannot stall the simulation (at the
 50 Hz poll of ``SimLoop`` that is 51,200 datagrams/s per link)."""
@@ -131,6 +134,9 @@ SENSORS = (
     | _S.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS | _S.MAV_SYS_STATUS_AHRS
     | _S.MAV_SYS_STATUS_SENSOR_BATTERY | _S.MAV_SYS_STATUS_PREARM_CHECK
 )
+HEALTH_EXTRA = _S.MAV_SYS_STATUS_GEOFENCE
+"""Health bits reported without the sensor being present: no geofence here, hence never
+breached (MAVProxy's fence module reads a missing health bit as a breach)."""
 
 _STREAM_IDS = {
     "HEARTBEAT": mavlink.MAVLINK_MSG_ID_HEARTBEAT,
@@ -222,6 +228,10 @@ class UdpTransport:
         from pymavlink import mavutil
 
         self._conn = mavutil.mavudp(f"{self.host}:{self.port}", input=self.listen)
+        try:
+            self._conn.port.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, UDP_RCVBUF_BYTES)
+        except OSError:
+            pass  # the kernel's default buffer then; a burst may lose more datagrams
 
     @property
     def bound_port(self) -> int:
@@ -383,6 +393,7 @@ class Endpoint:
             mavlink.MAVLINK_MSG_ID_MISSION_COUNT: self._on_mission_count,
             mavlink.MAVLINK_MSG_ID_MISSION_CLEAR_ALL: self._on_mission_clear_all,
             mavlink.MAVLINK_MSG_ID_TIMESYNC: self._on_timesync,
+            mavlink.MAVLINK_MSG_ID_PING: self._on_ping,
         }
 
     # -- links ----------------------------------------------------------------------------
@@ -678,6 +689,11 @@ class Endpoint:
         if msg.tc1 == 0:  # a request: answer with our (simulated) time in ns
             self._send(link, link.codec.timesync_encode(int(round(self._now * 1e9)), msg.ts1))
 
+    def _on_ping(self, link: Link, msg: Any) -> None:
+        if msg.target_system == 0 and msg.target_component == 0:  # a request: echo it
+            self._send(link, link.codec.ping_encode(msg.time_usec, msg.seq, msg.get_srcSystem(),
+                                                    msg.get_srcComponent()))
+
     # -- output ---------------------------------------------------------------------------------
     def _send(self, link: Link, msg: Any) -> None:
         link.codec.send(msg)
@@ -800,7 +816,7 @@ class Endpoint:
 
     def _sys_status(self, codec: Any, now: float) -> Any:
         cmd = self.commander
-        health = SENSORS
+        health = SENSORS | HEALTH_EXTRA
         if cmd.crashed is not None:
             health = 0
         elif cmd.arming_check(now):

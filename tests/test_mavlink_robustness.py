@@ -32,7 +32,7 @@ def _hovering_offboard() -> Rig:
 def _garbage(rig: Rig, rng: np.random.Generator) -> list[bytes]:
     """One step's worth of every kind of bad input, as datagrams."""
     c = MavClient(rig.mem.client)  # its own codec: frames only, nothing sent yet
-    frames = bad_frames(c, rng)
+    frames = bad_frames(c.codec, rng)
     nan = math.nan
     bad_msgs = [
         c.codec.set_position_target_local_ned_encode(0, 1, 1, 1, 0x9C7, 0, 0, 0, nan, 0, 0, 0,

@@ -144,13 +144,9 @@ def record_manual(path: Path) -> Endpoint:
     return s.close()
 
 
-def _frame(c: MavClient, msg: object) -> bytes:
-    return bytes(msg.pack(c.codec))  # type: ignore[attr-defined]
-
-
-def bad_frames(c: MavClient, rng: np.random.Generator) -> list[bytes]:
+def bad_frames(codec: mavlink.MAVLink, rng: np.random.Generator) -> list[bytes]:
     """Datagrams of undecodable input: random bytes, bad CRC, truncated, unknown id."""
-    good = _frame(c, c.codec.heartbeat_encode(6, 8, 0, 0, 4))
+    good = bytes(codec.heartbeat_encode(6, 8, 0, 0, 4).pack(codec))
     out: list[bytes] = [rng.integers(0, 256, 40, dtype=np.uint8).tobytes() for _ in range(5)]
     for i in range(5):
         bad = bytearray(good)
@@ -172,7 +168,7 @@ def record_bad_input(path: Path) -> Endpoint:
     rng = np.random.default_rng(3)
     nan, inf = math.nan, math.inf
     s.fly(1.0)
-    for data in bad_frames(c, rng):
+    for data in bad_frames(c.codec, rng):
         c.transport.write(data)
     s.fly(0.5)
     # Well-formed messages with bad content.

@@ -1,0 +1,90 @@
+"""A MAVSDK (native binding, PyPI ``mavsdk`` >= 4) flight against a MAVLink endpoint.
+
+    python tests/clients/mavsdk_flight.py PORT
+
+Listens on udp 127.0.0.1:PORT (the bridge's ``udpout`` target, as MAVSDK listens on 14540
+for PX4 SITL), then: connect, wait for a global position and home, arm, take off, offboard
+with set_velocity_body then set_velocity_ned, read position / attitude telemetry, stop
+offboard (Hold), land, wait for the disarm. Prints one JSON object with what it saw as its
+last line; exits non-zero at the first failure.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from typing import Any
+
+from mavsdk import ComponentType, Configuration, Mavsdk
+from mavsdk.plugins.action import Action
+from mavsdk.plugins.offboard import Offboard, VelocityBodyYawspeed, VelocityNedYaw
+from mavsdk.plugins.telemetry import Telemetry
+
+
+def wait_for(what: str, cond: Any, timeout_s: float) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if cond():
+            return
+        time.sleep(0.05)
+    raise TimeoutError(f"timed out waiting for {what}")
+
+
+def main(port: int) -> int:
+    out: dict[str, Any] = {"modes": []}
+    cfg = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
+    mav = Mavsdk(cfg)
+    mav.add_any_connection(f"udpin://127.0.0.1:{port}")
+    system = mav.first_autopilot(15.0)
+    if system is None:
+        raise TimeoutError("no autopilot discovered")
+    tel, act, off = Telemetry(system), Action(system), Offboard(system)
+
+    def mode() -> str:
+        name = tel.flight_mode().name
+        if not out["modes"] or out["modes"][-1] != name:
+            out["modes"].append(name)
+        return name
+
+    def alt() -> float:
+        return float(tel.position().relative_altitude_m)
+
+    wait_for("global position and home", lambda: tel.health().is_global_position_ok
+             and tel.health().is_home_position_ok, 15.0)
+    mode()
+    act.set_takeoff_altitude(3.0)
+    out["takeoff_altitude_param_m"] = act.get_takeoff_altitude()
+    act.arm()
+    wait_for("armed", tel.armed, 5.0)
+    act.takeoff()
+    wait_for("takeoff to 3 m", lambda: mode() == "HOLD" and alt() > 2.5, 20.0)
+    out["alt_after_takeoff_m"] = alt()
+    off.set_velocity_body(VelocityBodyYawspeed(0.0, 0.0, 0.0, 0.0))
+    off.start()
+    wait_for("offboard", lambda: mode() == "OFFBOARD", 5.0)
+    p0 = tel.position_velocity_ned().position
+    off.set_velocity_body(VelocityBodyYawspeed(2.0, 0.0, 0.0, 20.0))
+    time.sleep(3.0)
+    out["yaw_after_body_deg"] = tel.attitude_euler().yaw_deg
+    off.set_velocity_ned(VelocityNedYaw(0.0, 2.0, 0.0, 90.0))
+    time.sleep(3.0)
+    pv = tel.position_velocity_ned()
+    out["velocity_ned_m_s"] = [pv.velocity.north_m_s, pv.velocity.east_m_s,
+                               pv.velocity.down_m_s]
+    out["moved_m"] = [pv.position.north_m - p0.north_m, pv.position.east_m - p0.east_m]
+    q = tel.attitude_quaternion()
+    out["quaternion_norm"] = (q.w * q.w + q.x * q.x + q.y * q.y + q.z * q.z) ** 0.5
+    out["yaw_after_ned_deg"] = tel.attitude_euler().yaw_deg
+    off.stop()
+    wait_for("hold after offboard stop", lambda: mode() == "HOLD", 5.0)
+    act.land()
+    wait_for("landed and disarmed", lambda: (mode(), not tel.armed())[1], 30.0)
+    out["in_air_at_end"] = tel.in_air()
+    out["ok"] = True
+    print(json.dumps(out), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(int(sys.argv[1])))

@@ -1,0 +1,262 @@
+"""Integration over real UDP sockets: ``counterdrone bridge`` as a subprocess, flown by real
+clients (MAVSDK, MAVProxy) and by a pymavlink script sending signed, unsigned and bad input.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import common as mavlink
+
+from sim_bridge.bridge import replay
+from tests.data.record_fixtures import bad_frames
+from tests.mavlink_helpers import ARM
+
+ROOT = Path(__file__).resolve().parent.parent
+BIN = Path(sys.executable).parent
+CLIENTS = Path(__file__).resolve().parent / "clients"
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+class BridgeProcess:
+    """``counterdrone bridge ... --json`` in a subprocess; ``stop()`` sends SIGINT."""
+
+    def __init__(self, args: list[str], cwd: Path) -> None:
+        self.proc = subprocess.Popen(
+            [str(BIN / "counterdrone"), "bridge", "--json", *args], cwd=cwd,
+            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        assert self.proc.stdout is not None
+        self.banner: list[str] = []
+        deadline = time.monotonic() + 30.0
+        while time.monotonic() < deadline:
+            line = self.proc.stdout.readline()
+            if not line:
+                raise RuntimeError(f"bridge exited: {self.banner}")
+            self.banner.append(line.rstrip())
+            if line.startswith("Ctrl-C stops"):
+                return
+        raise TimeoutError("bridge did not start")
+
+    def stop(self) -> dict[str, Any]:
+        self.proc.send_signal(signal.SIGINT)
+        out, _ = self.proc.communicate(timeout=20)
+        assert self.proc.returncode == 0, out
+        return dict(json.loads(out.strip().splitlines()[-1]))
+
+    def kill(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait()
+
+
+@contextmanager
+def bridge(args: list[str], cwd: Path) -> Iterator[BridgeProcess]:
+    b = BridgeProcess(args, cwd)
+    try:
+        yield b
+    finally:
+        b.kill()
+
+
+def run_client(script: str, *args: str, timeout_s: float = 150.0) -> dict[str, Any]:
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    done = subprocess.run([sys.executable, str(CLIENTS / script), *args], cwd=ROOT, env=env,
+                          capture_output=True, text=True, timeout=timeout_s)
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    return dict(json.loads(done.stdout.strip().splitlines()[-1]))
+
+
+def test_bridge_banner_and_bad_arguments(tmp_path: Path) -> None:
+    port = free_udp_port()
+    with bridge(["--mavlink", f"udpin:127.0.0.1:{port}", "--duration", "0.5"], tmp_path) as b:
+        assert any(f"udpin:127.0.0.1:{port}" in line and "listens" in line
+                   for line in b.banner)
+        out, _ = b.proc.communicate(timeout=20)  # --duration: stops by itself
+        assert json.loads(out.strip().splitlines()[-1])["sim_time_s"] == pytest.approx(0.5)
+    for bad in (["--mavlink", "tcp:1.2.3.4:5"], ["--signing-key", "abc"],
+                ["--scenario", "nope"]):
+        done = subprocess.run([str(BIN / "counterdrone"), "bridge", *bad], cwd=tmp_path,
+                              capture_output=True, text=True, timeout=30)
+        assert done.returncode == 2, (bad, done.stdout, done.stderr)
+
+
+def test_mavsdk_arms_takes_off_flies_offboard_and_lands(tmp_path: Path) -> None:
+    port = free_udp_port()
+    tlog = tmp_path / "mavsdk.tlog"
+    with bridge(["--mavlink", f"udpout:127.0.0.1:{port}", "--speed", "2", "--tlog",
+                 str(tlog)], tmp_path) as b:
+        seen = run_client("mavsdk_flight.py", str(port))
+        summary = b.stop()
+    assert seen["ok"]
+    assert seen["modes"][-5:] == ["TAKEOFF", "HOLD", "OFFBOARD", "HOLD", "LAND"]
+    assert seen["takeoff_altitude_param_m"] == pytest.approx(3.0)
+    assert seen["alt_after_takeoff_m"] > 2.5
+    vn, ve, vd = seen["velocity_ned_m_s"]
+    assert abs(ve - 2.0) < 0.3 and abs(vn) < 0.3 and abs(vd) < 0.3
+    assert abs(seen["yaw_after_ned_deg"] - 90.0) < 5.0
+    assert seen["yaw_after_body_deg"] > 20.0  # 20 deg/s yaw rate for 3 s
+    assert abs(seen["quaternion_norm"] - 1.0) < 1e-3
+    assert seen["moved_m"][1] > 4.0 and seen["in_air_at_end"] is False
+    assert summary["mode"] == "LAND" and summary["armed"] is False
+    assert summary["rejected_total"] == 0
+    assert summary["acks"] == {"MAV_RESULT_ACCEPTED": summary["acks"]["MAV_RESULT_ACCEPTED"]}
+    # The tlog was closed on SIGINT and replays exactly.
+    out = replay(tlog)
+    assert out["position_samples_compared"] > 10
+    assert out["max_position_deviation_m"] == 0.0
+
+
+def test_mavproxy_shows_mode_arms_takes_off_and_lands(tmp_path: Path) -> None:
+    port = free_udp_port()
+    state = tmp_path / "mavproxy"
+    state.mkdir()
+    with bridge(["--mavlink", f"udpout:127.0.0.1:{port}", "--speed", "2"], tmp_path) as b:
+        seen = run_client("mavproxy_flight.py", str(port), str(state))
+        summary = b.stop()
+    assert seen["ok"]
+    assert "Mode LOITER" in seen["seen"]["mode"]
+    assert seen["seen"]["takeoff_mode"].startswith("TAKEOFF>")
+    assert seen["seen"]["land_mode"].startswith("LAND>")
+    assert summary["mode"] == "LAND" and summary["armed"] is False
+    assert summary["acks"].get("MAV_RESULT_ACCEPTED", 0) >= 3
+    assert summary["handled"]["COMMAND_LONG"] >= 3 and summary["handled"]["HEARTBEAT"] >= 5
+    # MAVProxy's own tlog of the session is readable by pymavlink and holds our heartbeats.
+    logs = list(state.rglob("*.tlog"))
+    assert logs
+    conn = mavutil.mavlink_connection(str(logs[0]))
+    hb = conn.recv_match(type="HEARTBEAT", condition="HEARTBEAT.autopilot==12")
+    assert hb is not None and hb.custom_mode in (50593792, 33816576, 100925440)
+
+
+class UdpClient:
+    """A pymavlink client sending to a bridge that listens (udpin) on ``port``."""
+
+    def __init__(self, port: int, key: bytes | None = None) -> None:
+        self.conn = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=255,
+                                               source_component=190, dialect="common")
+        if key is not None:
+            self.conn.setup_signing(key, sign_outgoing=True)
+
+    def heartbeat(self) -> None:
+        self.conn.mav.heartbeat_send(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0,
+                                     0)
+
+    def command(self, command: int, *params: float) -> None:
+        p = list(params) + [0.0] * (7 - len(params))
+        self.conn.mav.command_long_send(1, 1, command, 0, *p)
+
+    def wait(self, mtype: str, timeout_s: float, **fields: Any) -> Any:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            m = self.conn.recv_match(type=mtype, blocking=True, timeout=0.05)
+            if m is not None and all(getattr(m, k) == v for k, v in fields.items()):
+                return m
+        return None
+
+    def drain(self) -> None:
+        while self.conn.recv_match(blocking=False) is not None:
+            pass
+
+
+def test_signing_rejects_unsigned_frames_over_udp(tmp_path: Path) -> None:
+    port = free_udp_port()
+    key = bytes(range(100, 132))
+    with bridge(["--mavlink", f"udpin:127.0.0.1:{port}", "--signing-key", key.hex()],
+                tmp_path) as b:
+        unsigned = UdpClient(port)
+        for _ in range(3):
+            unsigned.heartbeat()
+            unsigned.command(mavlink.MAV_CMD_REQUEST_MESSAGE,
+                             mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
+        assert unsigned.wait("COMMAND_ACK", 1.0) is None
+        signed = UdpClient(port, key)
+        signed.heartbeat()
+        signed.command(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
+        ack = signed.wait("COMMAND_ACK", 2.0)
+        assert ack is not None and ack.result == 0
+        hb = signed.wait("HEARTBEAT", 2.0)
+        assert hb is not None and hb.get_signed()
+        summary = b.stop()
+    assert summary["rejected"] == {"bad_signature": 6}
+    assert summary["acks"] == {"MAV_RESULT_ACCEPTED": 1}
+
+
+def test_burst_and_bad_input_over_udp_keep_it_flying(tmp_path: Path) -> None:
+    """Bad frames of every kind, then 20,000 messages/s for 5 s: the drone holds its hover,
+    every bad frame is counted, and a command afterwards is answered within 100 ms."""
+    port = free_udp_port()
+    with bridge(["--mavlink", f"udpin:127.0.0.1:{port}"], tmp_path) as b:
+        c = UdpClient(port)
+        c.heartbeat()
+        c.command(ARM, 1.0)
+        assert c.wait("COMMAND_ACK", 3.0, command=ARM).result == 0
+        c.conn.mav.command_long_send(1, 1, mavlink.MAV_CMD_NAV_TAKEOFF, 0, *([math.nan] * 6),
+                                     488.0 + 3.0)
+        assert c.wait("COMMAND_ACK", 3.0, command=mavlink.MAV_CMD_NAV_TAKEOFF).result == 0
+        time.sleep(5.0)  # climb to 3 m and settle in LOITER
+        c.drain()
+        before = c.wait("LOCAL_POSITION_NED", 2.0)
+        assert before is not None and abs(before.z + 3.0) < 0.3
+        enc = mavlink.MAVLink(None, 200, 1)
+        nan = math.nan
+        rng = np.random.default_rng(7)
+        frames = bad_frames(enc, rng)
+        frames += [bytes(m.pack(enc)) for m in (
+            enc.heartbeat_encode(6, 8, 0, 0, 4),
+            enc.command_long_encode(9, 1, ARM, 0, 0, 21196, 0, 0, 0, 0, 0),
+            enc.set_position_target_local_ned_encode(0, 1, 1, 1, 0x9C7, 0, 0, 0, nan, 0, 0, 0,
+                                                     0, 0, 0, 0),
+            enc.manual_control_encode(1, 3000, 0, 500, 0, 0),
+        )]
+        sock = c.conn.port
+        dest = ("127.0.0.1", port)
+        rate, seconds = 20_000, 5.0
+        sent = 0
+        t0 = time.monotonic()
+        while (elapsed := time.monotonic() - t0) < seconds:
+            target = min(int(elapsed * rate), int(rate * seconds))
+            while sent < target:
+                sock.sendto(frames[sent % len(frames)], dest)
+                sent += 1
+            time.sleep(0.0005)
+        assert sent >= 0.95 * rate * seconds
+        c.drain()
+        latencies = []
+        for _ in range(5):
+            t = time.perf_counter()
+            c.command(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
+            ack = c.wait("COMMAND_ACK", 1.0, command=mavlink.MAV_CMD_REQUEST_MESSAGE)
+            assert ack is not None and ack.result == 0
+            latencies.append(time.perf_counter() - t)
+        c.drain()
+        after = c.wait("LOCAL_POSITION_NED", 2.0)
+        summary = b.stop()
+    print(f"ACK latencies after the burst {latencies}, sent {sent}, rejected "
+          f"{summary['rejected_total']}, handled {summary['handled']}")
+    assert max(latencies) < 0.1, latencies
+    assert math.dist((before.x, before.y, before.z), (after.x, after.y, after.z)) < 0.2
+    assert summary["armed"] is True and summary["mode"] == "LOITER"
+    rej = summary["rejected"]
+    for cause in ("bad_prefix", "bad_crc", "truncated", "unknown_id", "wrong_target",
+                  "bad_setpoint", "bad_manual_control"):
+        assert rej.get(cause, 0) > 1000, (cause, rej)
+    assert summary["rejected_total"] > 0.5 * sent
