@@ -205,7 +205,8 @@ class MemoryLink:
 class UdpTransport:
     """pymavlink's UDP socket (``udpin:HOST:PORT`` listens, ``udpout:HOST:PORT`` sends).
 
-    The socket is created by ``open()``, never by the constructor. Socket errors on write
+    The socket is created by ``open()``, never by the constructor; a udpout socket to a
+    local client is bound to 127.0.0.1 (its replies come back to it). Socket errors on write
     (nobody listening yet on a udpout port) are dropped like PX4 drops them; errors on read
     are counted in ``errors``.
     """
@@ -228,6 +229,11 @@ class UdpTransport:
         from pymavlink import mavutil
 
         self._conn = mavutil.mavudp(f"{self.host}:{self.port}", input=self.listen)
+        if not self.listen:
+            # Send from the loopback interface when the client is local: nothing of the
+            # bridge is then reachable from outside unless a URL names another host.
+            local = self.host in ("127.0.0.1", "localhost")
+            self._conn.port.bind(("127.0.0.1" if local else "0.0.0.0", 0))
         try:
             self._conn.port.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, UDP_RCVBUF_BYTES)
         except OSError:
@@ -436,14 +442,19 @@ class Endpoint:
         self._now = now
         handled = 0
         for link in self.links:
-            link.now = now
             read = link.transport.read
+            data = read()
+            if not data:  # the common case at 50 Hz: nothing arrived
+                continue
+            link.now = now
             for _ in range(MAX_CHUNKS_PER_POLL):
+                handled += self._receive(link, data, now)
                 data = read()
                 if not data:
                     break
-                handled += self._receive(link, data, now)
-        self._drain_statustext(now)
+        rej = self.rejected
+        if self.commander.statustext or self._statustext or rej.total != rej.reported_total:
+            self._drain_statustext(now)
         return handled
 
     def _receive(self, link: Link, data: bytes, now: float) -> int:
