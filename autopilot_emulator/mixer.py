@@ -45,6 +45,13 @@ def unmix(m: tuple[float, float, float, float]) -> tuple[float, float, float, fl
 
 _NO_SAT = (False, False, False)
 
+# The fast mix below relies on the quad-X symmetry of the tables.
+_R0, _R1, _R2, _R3 = ROLL_FACTORS
+_P0, _P1, _P2, _P3 = PITCH_FACTORS
+if not ((_R1, _P1) == (-_R0, -_P0) and (_R3, _P3) == (-_R2, -_P2)
+        and YAW_FACTORS == (1.0, 1.0, -1.0, -1.0)):
+    raise ImportError("QuadXMixer.mix assumes mirrored quad-X factor tables")
+
 
 class QuadXMixer:
     """Allocates (thrust, roll, pitch, yaw) to four ESC commands."""
@@ -83,60 +90,50 @@ class QuadXMixer:
     def mix(
         self, thrust: float, roll: float, pitch: float, yaw: float
     ) -> tuple[float, float, float, float]:
-        """Return the four ESC commands in [0, 1]."""
-        r0, r1, r2, r3 = ROLL_FACTORS
-        p0, p1, p2, p3 = PITCH_FACTORS
+        """Return the four ESC commands in [0, 1].
+
+        Written for the quad-X symmetry of the factor tables (checked at import): motor 1 is
+        motor 0 mirrored in roll and pitch, motor 3 is motor 2 mirrored, so the roll/pitch
+        parts are +-a and +-b; this runs every physics step.
+        """
         sat_pos = sat_neg = _NO_SAT
-        # Roll/pitch part of each motor.
-        rp0 = roll * r0 + pitch * p0
-        rp1 = roll * r1 + pitch * p1
-        rp2 = roll * r2 + pitch * p2
-        rp3 = roll * r3 + pitch * p3
-        hi = max(rp0, rp1, rp2, rp3)
-        lo = min(rp0, rp1, rp2, rp3)
-        span = hi - lo
-        if span > 1.0:
+        a = roll * _R0 + pitch * _P0  # motor 0; motor 1 gets -a
+        b = roll * _R2 + pitch * _P2  # motor 2; motor 3 gets -b
+        aa = a if a >= 0.0 else -a
+        ab = b if b >= 0.0 else -b
+        hi = aa if aa > ab else ab  # the roll/pitch parts span [-hi, hi]
+        if hi > 0.5:
             # Roll/pitch alone exceed the motor range: scale them into it, centre the thrust.
-            k = 1.0 / span
-            rp0 *= k
-            rp1 *= k
-            rp2 *= k
-            rp3 *= k
-            lo *= k
-            hi *= k
-            thrust = -lo
+            k = 0.5 / hi
+            a *= k
+            b *= k
+            aa *= k
+            ab *= k
+            hi = 0.5
+            thrust = 0.5
             sat_pos, sat_neg = _rp_flags(roll, pitch)
         elif thrust + hi > 1.0:
             thrust = 1.0 - hi
             sat_pos, sat_neg = _rp_flags(roll, pitch)
-        elif thrust + lo < 0.0:
-            thrust = -lo
-        m0 = thrust + rp0
-        m1 = thrust + rp1
-        m2 = thrust + rp2
-        m3 = thrust + rp3
-        # Yaw gets the remaining headroom of the motors it raises and lowers.
-        y0, y1, y2, y3 = YAW_FACTORS
-        margin = min(thrust + lo, 1.0 - thrust - hi)
-        if yaw > margin or -yaw > margin:
-            room = min(
-                (1.0 - m0) if y0 * yaw > 0.0 else m0,
-                (1.0 - m1) if y1 * yaw > 0.0 else m1,
-                (1.0 - m2) if y2 * yaw > 0.0 else m2,
-                (1.0 - m3) if y3 * yaw > 0.0 else m3,
-            )
-            if abs(yaw) > room:
-                if yaw > 0.0:
-                    sat_pos = (sat_pos[0], sat_pos[1], True)
-                else:
-                    sat_neg = (sat_neg[0], sat_neg[1], True)
-                yaw = math.copysign(max(room, 0.0), yaw)
+        elif thrust < hi:
+            thrust = hi
+        # Yaw gets the remaining headroom: motors 0 and 1 move with +yaw, 2 and 3 against it.
+        if yaw > 0.0:
+            room = min(1.0 - thrust - aa, thrust - ab)
+            if yaw > room:
+                sat_pos = (sat_pos[0], sat_pos[1], True)
+                yaw = room if room > 0.0 else 0.0
+        elif yaw < 0.0:
+            room = min(thrust - aa, 1.0 - thrust - ab)
+            if -yaw > room:
+                sat_neg = (sat_neg[0], sat_neg[1], True)
+                yaw = -room if room > 0.0 else 0.0
+        m0 = thrust + a + yaw
+        m1 = thrust - a + yaw
+        m2 = thrust + b - yaw
+        m3 = thrust - b - yaw
         self.sat_pos = sat_pos
         self.sat_neg = sat_neg
-        m0 += yaw * y0
-        m1 += yaw * y1
-        m2 += yaw * y2
-        m3 += yaw * y3
         self.thrusts = (m0, m1, m2, m3)
         if self._inv2f == 0.0:
             e = self.thrust_to_esc
