@@ -213,6 +213,7 @@ class Bridge:
         speed = self.config.speed
         dt = sim.dt
         wall0 = time.monotonic()
+        last_flush = wall0
         while not should_stop():
             target = (time.monotonic() - wall0) * speed
             if duration_s is not None:
@@ -225,8 +226,9 @@ class Bridge:
                 break
             if steps == 0:
                 time.sleep(min(0.002, dt / speed))
-            if loop.tlog is not None and sim.steps % 250 == 0:
-                loop.tlog.flush()
+            if loop.tlog is not None and time.monotonic() - last_flush > 1.0:
+                loop.tlog.flush()  # a killed bridge loses at most a second of log
+                last_flush = time.monotonic()
 
     def summary(self) -> dict[str, Any]:
         loop = self.loop

@@ -92,6 +92,13 @@ def test_bridge_banner_and_bad_arguments(tmp_path: Path) -> None:
                    for line in b.banner)
         out, _ = b.proc.communicate(timeout=20)  # --duration: stops by itself
         assert json.loads(out.strip().splitlines()[-1])["sim_time_s"] == pytest.approx(0.5)
+    with bridge(["--mavlink", f"udpin:127.0.0.1:{port}", "--duration", "4", "--speed", "4"],
+                tmp_path) as b:
+        t = time.monotonic()  # from the banner: 4 s simulated at x4 is 1 s of wall clock
+        out, _ = b.proc.communicate(timeout=20)
+        wall = time.monotonic() - t
+    assert json.loads(out.strip().splitlines()[-1])["sim_time_s"] == pytest.approx(4.0)
+    assert 0.95 < wall < 2.0, wall
     for bad in (["--mavlink", "tcp:1.2.3.4:5"], ["--signing-key", "abc"],
                 ["--scenario", "nope"]):
         done = subprocess.run([str(BIN / "counterdrone"), "bridge", *bad], cwd=tmp_path,
