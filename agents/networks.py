@@ -1,0 +1,172 @@
+"""The JNN of the thesis (SPEC.md, Chapter V/VI): image conv stack + scalars -> Q-values.
+
+Layers (names used for freezing in transfer learning): ``conv1`` Conv(32, 4x4, stride 4, ReLU),
+``conv2`` Conv(64, 3x3, stride 2, ReLU), flatten, concat with the scalar vector, ``dense1``..
+``dense3`` Dense(256, ReLU), ``head`` linear. The plain head is Dense(n_actions); the dueling head
+is keras-rl's: Dense(n_actions + 1) whose first output is V and the rest A, combined by
+``avg`` (Q = V + A - mean A), ``max`` (Q = V + A - max A) or ``naive`` (Q = V + A).
+
+Appendix B of the thesis lists 887,203 parameters for a 30x100 image, 9 scalars and 3 actions.
+That count comes from a Keras data-format mix-up: conv1 ran channels-first on the (1, 30, 100)
+input and gave (32, 7, 25), and conv2 then read that tensor channels-last, i.e. as a 32x7 image
+with 25 channels, giving (15, 3, 64) = 2,880 features (conv2: 25*9*64 + 64 = 14,464 parameters).
+``conv_layout="thesis_keras"`` reproduces exactly that (permute before conv2); the default
+``"channels_first"`` is the network as described in the text (conv2 over the 7x25 map with 32
+channels, 64x3x12 = 2,304 features, 743,779 parameters for the same shapes).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import gymnasium as gym
+import numpy as np
+import torch
+from torch import nn
+
+DuelingType = Literal["avg", "max", "naive"]
+ConvLayout = Literal["channels_first", "thesis_keras"]
+
+
+@dataclass(frozen=True)
+class NetworkConfig:
+    """Shape of the JNN; defaults from SPEC.md (Chapter VI Model-1: dueling 'avg')."""
+
+    dueling: bool = True
+    """Dueling head (V + A streams from the last hidden layer) instead of a plain Q head."""
+    dueling_type: DuelingType = "avg"
+    """How V and A combine: 'avg' (thesis), 'max' or 'naive'."""
+    conv_layout: ConvLayout = "channels_first"
+    """'channels_first' (as the text says) or 'thesis_keras' (the Appendix B parameter count)."""
+    conv1_filters: int = 32
+    """Filters of the first convolution (4x4, stride 4)."""
+    conv2_filters: int = 64
+    """Filters of the second convolution (3x3, stride 2)."""
+    hidden: tuple[int, ...] = (256, 256, 256)
+    """Widths of the dense ReLU layers after the concatenation."""
+    image_scale: float = 1.0 / 255.0
+    """Factor applied to the uint8 image before the first convolution."""
+
+
+def _conv_out(size: int, kernel: int, stride: int) -> int:
+    """Output length of a 'valid' convolution."""
+    return (size - kernel) // stride + 1
+
+
+class JNN(nn.Module):
+    """Joint image + scalars Q-network; ``forward(image, scalars) -> Q`` of shape (B, n_actions).
+
+    ``image`` is (B, H, W) or (B, C, H, W), any dtype (uint8 is scaled by ``image_scale``);
+    ``scalars`` is (B, k) float32.
+    """
+
+    LAYERS: tuple[str, ...] = ("conv1", "conv2", "dense1", "dense2", "dense3", "head")
+
+    def __init__(
+        self,
+        image_shape: tuple[int, ...],
+        n_scalars: int,
+        n_actions: int,
+        config: NetworkConfig | None = None,
+    ) -> None:
+        super().__init__()
+        cfg = config or NetworkConfig()
+        self.config = cfg
+        if len(image_shape) == 2:
+            channels, height, width = 1, image_shape[0], image_shape[1]
+        elif len(image_shape) == 3:
+            channels, height, width = image_shape
+        else:
+            raise ValueError(f"image shape must be (H, W) or (C, H, W), got {image_shape}")
+        self.image_shape = tuple(int(s) for s in image_shape)
+        self.n_scalars = int(n_scalars)
+        self.n_actions = int(n_actions)
+        h1, w1 = _conv_out(height, 4, 4), _conv_out(width, 4, 4)
+        if cfg.conv_layout == "channels_first":
+            c2_in, h2_in, w2_in = cfg.conv1_filters, h1, w1
+        elif cfg.conv_layout == "thesis_keras":
+            # conv1's (C, H, W) output read as (H, W, C): height C, width H, W channels.
+            c2_in, h2_in, w2_in = w1, cfg.conv1_filters, h1
+        else:
+            raise ValueError(f"unknown conv_layout {cfg.conv_layout!r}")
+        h2, w2 = _conv_out(h2_in, 3, 2), _conv_out(w2_in, 3, 2)
+        if min(h1, w1, h2, w2) < 1:
+            raise ValueError(f"image {image_shape} too small for the JNN convolutions")
+        self.conv1 = nn.Conv2d(channels, cfg.conv1_filters, kernel_size=4, stride=4)
+        self.conv2 = nn.Conv2d(c2_in, cfg.conv2_filters, kernel_size=3, stride=2)
+        self.n_features = cfg.conv2_filters * h2 * w2
+        widths = (self.n_features + self.n_scalars, *cfg.hidden)
+        if len(cfg.hidden) != 3:
+            raise ValueError("the JNN has exactly three dense layers (dense1..dense3)")
+        self.dense1 = nn.Linear(widths[0], widths[1])
+        self.dense2 = nn.Linear(widths[1], widths[2])
+        self.dense3 = nn.Linear(widths[2], widths[3])
+        self.head = nn.Linear(widths[3], self.n_actions + (1 if cfg.dueling else 0))
+
+    def forward(self, image: torch.Tensor, scalars: torch.Tensor) -> torch.Tensor:
+        """Q-values (B, n_actions) for a batch of observations."""
+        x = image.float()
+        if x.dim() == 3:
+            x = x.unsqueeze(1)
+        x = torch.relu(self.conv1(x * self.config.image_scale))
+        if self.config.conv_layout == "thesis_keras":
+            x = x.permute(0, 3, 1, 2)
+        x = torch.relu(self.conv2(x))
+        x = torch.cat((x.flatten(1), scalars.float()), dim=1)
+        x = torch.relu(self.dense1(x))
+        x = torch.relu(self.dense2(x))
+        x = torch.relu(self.dense3(x))
+        out = self.head(x)
+        if not self.config.dueling:
+            return out
+        return dueling_combine(out[:, :1], out[:, 1:], self.config.dueling_type)
+
+    def layer(self, name: str) -> nn.Module:
+        """The sub-module called ``name`` (one of ``LAYERS``)."""
+        if name not in self.LAYERS:
+            raise ValueError(f"unknown layer {name!r}; the JNN has {', '.join(self.LAYERS)}")
+        module: nn.Module = getattr(self, name)
+        return module
+
+
+def dueling_combine(
+    value: torch.Tensor, advantage: torch.Tensor, kind: DuelingType
+) -> torch.Tensor:
+    """Q from V (B, 1) and A (B, n): 'avg' V + A - mean A, 'max' V + A - max A, 'naive' V + A."""
+    if kind == "avg":
+        return value + advantage - advantage.mean(dim=1, keepdim=True)
+    if kind == "max":
+        return value + advantage - advantage.max(dim=1, keepdim=True).values
+    if kind == "naive":
+        return value + advantage
+    raise ValueError(f"unknown dueling type {kind!r}")
+
+
+def observation_shapes(observation_space: gym.Space) -> tuple[tuple[int, ...], int]:
+    """(image shape, number of scalars) of a ``Dict(image=Box, scalars=Box)`` space."""
+    if not isinstance(observation_space, gym.spaces.Dict):
+        raise ValueError("observation space must be Dict(image=Box, scalars=Box)")
+    image = observation_space.spaces.get("image")
+    scalars = observation_space.spaces.get("scalars")
+    if not isinstance(image, gym.spaces.Box) or not isinstance(scalars, gym.spaces.Box):
+        raise ValueError("observation space must be Dict(image=Box, scalars=Box)")
+    if len(scalars.shape) != 1:
+        raise ValueError(f"scalars must be a vector, got shape {scalars.shape}")
+    return tuple(int(s) for s in image.shape), int(scalars.shape[0])
+
+
+def build_jnn(
+    observation_space: gym.Space, action_space: gym.Space, config: NetworkConfig | None = None
+) -> JNN:
+    """A JNN whose input and output sizes come from the env's spaces."""
+    if not isinstance(action_space, gym.spaces.Discrete):
+        raise ValueError("the JNN needs a Discrete action space")
+    image_shape, n_scalars = observation_shapes(observation_space)
+    return JNN(image_shape, n_scalars, int(action_space.n), config)
+
+
+def count_parameters(module: nn.Module, trainable_only: bool = False) -> int:
+    """Number of parameters (all, or only those with requires_grad)."""
+    params = (p for p in module.parameters() if p.requires_grad or not trainable_only)
+    return int(sum(int(np.prod(p.shape)) for p in params))
