@@ -111,3 +111,18 @@ def test_tlog_records_frame_exact_timestamps() -> None:
     assert all((t - FIXED_EPOCH_US) % 4000 == 0 for t, _ in recs)
     assert {f[0] for _, f in recs} <= {0xFD, 0xFE}
     assert any(f[0] == 0xFE for _, f in recs)  # the MAVLink 1 frames the client sent
+
+
+def test_pymavlink_log_tools_read_the_fixtures() -> None:
+    """mavlogdump.py (pymavlink's tool, what MAVProxy users reach for) reads the tlog."""
+    import subprocess
+    import sys
+
+    tool = Path(sys.executable).with_name("mavlogdump.py")
+    done = subprocess.run([sys.executable, str(tool), "--types", "HEARTBEAT",
+                           str(DATA / "manual.tlog")], capture_output=True, text=True,
+                          timeout=60)
+    assert done.returncode == 0, done.stderr
+    ours = [line for line in done.stdout.splitlines() if "autopilot : 12" in line]
+    assert len(ours) == len(read_tlog(DATA / "manual.tlog")["HEARTBEAT"]) > 20
+    assert ours[0].startswith("2026-01-01 00:00:00")
