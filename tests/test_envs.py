@@ -217,3 +217,15 @@ def test_pronav_catches_a_moving_target():
     env = gym.make("counterdrone/Counter3D-v0", scenario="thesis/ch7-3d-moving").unwrapped
     res = evaluate_pilot(env, ProportionalNavigation(), 5)
     assert res["success_rate"] == 1.0
+
+
+def test_teleport_starts_around_the_target():
+    env = _make("thesis/ch6-model7").unwrapped
+    starts = []
+    for seed in range(6):
+        _, info = env.reset(seed=seed)
+        p, t = info["position"], info["target_position"]
+        r = math.hypot(p[0] - t[0], p[1] - t[1])
+        assert 3.9 <= r <= 10.1
+        starts.append(p)
+    assert len({round(p[0], 1) for p in starts}) > 3  # different places each episode

@@ -65,11 +65,10 @@ class EnvConfig:
     random_heading: bool = False
     """Random initial heading (Chapter VI Model 8, Chapter V training)."""
     teleport: bool = False
-    """Random start position each episode (Chapter VI Model 7)."""
-    teleport_x_range: tuple[float, float] = (-3.0, 3.0)
-    """Learner start north range for teleport, m."""
-    teleport_y_range: tuple[float, float] = (-3.0, 3.0)
-    """Learner start east range for teleport, m."""
+    """Start each episode somewhere around the target (Chapter VI Model 7: "the agent starts
+    the episode in different locations around the target")."""
+    teleport_radius_m: tuple[float, float] = (4.0, 10.0)
+    """Horizontal distance range from the target of a teleported start, m (ours)."""
     target_x_range: tuple[float, float] | None = None
     """Target start north range drawn each episode (Chapter VI: [8, 14]), m; None: fixed."""
     forward_speed_m_s: float = 2.0
@@ -170,16 +169,30 @@ class MavlinkPilotEnv(gym.Env):  # type: ignore[type-arg]
         yaw = ls.yaw_deg
         if cfg.random_heading:
             yaw = float(rng.uniform(-180.0, 180.0))
-        if cfg.teleport:
-            n = float(rng.uniform(*cfg.teleport_x_range))
-            e = float(rng.uniform(*cfg.teleport_y_range))
-        learner = dataclasses.replace(ls, start=(n, e, alt), yaw_deg=yaw)
         drones = list(sc.drones)
         if cfg.target_x_range is not None and drones and drones[0].role == "target":
             t = drones[0]
             tx = float(rng.uniform(*cfg.target_x_range))
             drones[0] = _moved(t, tx)
+        if cfg.teleport and drones:
+            n, e = self._teleport_start(rng, drones[0].start, alt)
+        learner = dataclasses.replace(ls, start=(n, e, alt), yaw_deg=yaw)
         return dataclasses.replace(sc, learner=learner, drones=tuple(drones))
+
+    def _teleport_start(self, rng: np.random.Generator, target: tuple[float, float, float],
+                        alt: float) -> tuple[float, float]:
+        """A start around the target, clear of obstacles and inside the geofence."""
+        fence = self.world.geofence
+        for _ in range(100):
+            r = float(rng.uniform(*self.config.teleport_radius_m))
+            a = float(rng.uniform(-math.pi, math.pi))
+            n, e = target[0] + r * math.cos(a), target[1] + r * math.sin(a)
+            if fence.violation(n, e, -alt) is not None:
+                continue
+            d, _ = self.world.nearest_obstacle(np.array([[n, e, -alt]]))
+            if d[0] > 1.5:
+                return n, e
+        raise RuntimeError("no obstacle-free teleport start found around the target")
 
     def _start(self, seed: int) -> None:
         rng = np.random.default_rng(seed)
