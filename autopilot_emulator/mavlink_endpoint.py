@@ -379,6 +379,7 @@ class Endpoint:
         self._st_window_start = -math.inf
         self._st_sent_in_window = 0
         self._st_suppressed = 0
+        self._st_id = 0
         self._last_reject_report = -math.inf
         self._param_names = self.params.names()
         self._param_index = {n: i for i, n in enumerate(self._param_names)}
@@ -464,7 +465,7 @@ class Endpoint:
         except Exception as exc:  # noqa: BLE001 - a parser bug must not stop the vehicle
             self.rejected.add("parser_error")
             link.reset_parser()
-            self._say(mavlink.MAV_SEVERITY_WARNING, f"MAVLink parser error: {exc}"[:50])
+            self._say(mavlink.MAV_SEVERITY_WARNING, f"MAVLink parser error: {exc}")
             return 0
         if codec.buf_len() > 0:
             self.rejected.add("truncated")
@@ -492,7 +493,7 @@ class Endpoint:
             except Exception as exc:  # noqa: BLE001 - never let one message crash the link
                 self.rejected.add("handler_error")
                 self._say(mavlink.MAV_SEVERITY_ERROR,
-                          f"{msg.get_type()} not handled: {exc}"[:50])
+                          f"{msg.get_type()} not handled: {exc}")
                 continue
             name = msg.get_type()
             self.handled[name] = self.handled.get(name, 0) + 1
@@ -652,7 +653,7 @@ class Endpoint:
                 return
             name = self._param_names[msg.param_index]
         if name not in self._param_index:
-            self._reject(DENIED, f"PARAM_REQUEST_READ: unknown {name!r}"[:50], "bad_param")
+            self._reject(DENIED, f"PARAM_REQUEST_READ: unknown {name!r}", "bad_param")
             return
         self._send_param(link, name)
 
@@ -661,7 +662,7 @@ class Endpoint:
             return
         name = _param_id(msg.param_id)
         if name not in self._param_index:
-            self._reject(DENIED, f"PARAM_SET: unknown {name!r}"[:50], "bad_param")
+            self._reject(DENIED, f"PARAM_SET: unknown {name!r}", "bad_param")
             return
         value = float(msg.param_value)
         if self.params.spec(name).kind == INT32 and msg.param_type in _INT_TYPES:
@@ -669,7 +670,7 @@ class Endpoint:
         try:
             self.params.set(name, value)
         except ParameterError as exc:
-            self._reject(DENIED, f"PARAM_SET {exc}"[:50], "bad_param")
+            self._reject(DENIED, f"PARAM_SET {exc}", "bad_param")
         self._send_param(link, name)  # PX4 answers with the value now in force
 
     # -- mission, time ----------------------------------------------------------------------------
@@ -748,10 +749,16 @@ class Endpoint:
         while queue and self._st_sent_in_window < STATUSTEXT_MAX_PER_S:
             severity, text = queue.popleft()
             self._st_sent_in_window += 1
+            chunks = _statustext_chunks(text)
+            text_id = 0
+            if len(chunks) > 1:  # MAVLink 2 chunked STATUSTEXT: same id, chunk_seq 0, 1, ...
+                self._st_id = self._st_id % 65535 + 1
+                text_id = self._st_id
             for link in self.links:
                 link.now = now
-                self._send(link, link.codec.statustext_encode(
-                    severity, text.encode("utf-8", "replace")[:50]))
+                for seq, chunk in enumerate(chunks):
+                    self._send(link, link.codec.statustext_encode(severity, chunk, text_id,
+                                                                  seq))
         while len(queue) > STATUSTEXT_QUEUE_MAX:  # a flood: keep the newest, count the rest
             queue.popleft()
             self._st_suppressed += 1
@@ -929,6 +936,24 @@ _BUILDERS: dict[str, Callable[[Endpoint, Any, float], Any]] = {
 _INT_TYPES = (mavlink.MAV_PARAM_TYPE_INT32, mavlink.MAV_PARAM_TYPE_UINT32,
               mavlink.MAV_PARAM_TYPE_INT16, mavlink.MAV_PARAM_TYPE_UINT16,
               mavlink.MAV_PARAM_TYPE_INT8, mavlink.MAV_PARAM_TYPE_UINT8)
+
+
+STATUSTEXT_CHUNK = 50
+"""Bytes of text per STATUSTEXT message."""
+STATUSTEXT_MAX_BYTES = 200
+"""Longer texts (an exception's message, say) are cut here: four chunks at most."""
+
+
+def _statustext_chunks(text: str) -> list[bytes]:
+    """A text cut into STATUSTEXT chunks; a text filling its last chunk exactly gets an empty
+    terminating chunk (the receiver reassembles until a chunk shorter than 50 bytes)."""
+    raw = text.encode("utf-8", "replace")[:STATUSTEXT_MAX_BYTES]
+    if len(raw) <= STATUSTEXT_CHUNK:
+        return [raw]
+    chunks = [raw[i:i + STATUSTEXT_CHUNK] for i in range(0, len(raw), STATUSTEXT_CHUNK)]
+    if len(chunks[-1]) == STATUSTEXT_CHUNK:
+        chunks.append(b"")
+    return chunks
 
 
 def _us(t: float) -> int:

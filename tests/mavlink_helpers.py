@@ -65,6 +65,22 @@ def of_type(msgs: list[Any], name: str) -> list[Any]:
     return [m for m in msgs if m.get_type() == name]
 
 
+def texts(msgs: list[Any]) -> list[str]:
+    """STATUSTEXT texts, chunked ones (same id, chunk_seq 0, 1, ...) reassembled."""
+    out: list[str] = []
+    parts: dict[int, list[str]] = {}
+    for m in msgs:
+        if m.get_type() != "STATUSTEXT":
+            continue
+        if m.id == 0:
+            out.append(m.text)
+            continue
+        parts.setdefault(m.id, []).append(m.text)
+        if len(m.text) < 50:
+            out.append("".join(parts.pop(m.id)))
+    return out
+
+
 def counts(msgs: list[Any]) -> Counter[str]:
     return Counter(m.get_type() for m in msgs)
 

@@ -19,7 +19,7 @@ from autopilot_emulator.mavlink_endpoint import (
     profile_for_url,
 )
 from autopilot_emulator.messages import NavState, PositionTarget
-from tests.mavlink_helpers import ARM, Rig, counts, modes, of_type
+from tests.mavlink_helpers import ARM, Rig, counts, modes, of_type, texts
 
 MSG_LPN = mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED
 
@@ -111,8 +111,8 @@ def test_command_ack_addressed_to_sender_for_every_command() -> None:
     acks = of_type(msgs, "COMMAND_ACK")
     assert [(a.command, a.result, a.target_system, a.target_component) for a in acks] == [
         (mavlink.MAV_CMD_NAV_LAND, 0, 42, 17), (31999, mavlink.MAV_RESULT_UNSUPPORTED, 42, 17)]
-    texts = [m.text for m in of_type(msgs, "STATUSTEXT")]
-    assert any("31999" in t and "not supported" in t for t in texts)
+    said = texts(msgs)
+    assert any("31999" in t and "not supported" in t for t in said)
 
 
 def test_arm_takeoff_loiter_land_disarm_via_mavlink() -> None:
@@ -197,7 +197,7 @@ def test_param_list_read_set_bytewise_int32() -> None:
     assert struct.unpack("<i", struct.pack("<f", echoed["COM_OBL_RC_ACT"]))[0] == 4
     assert rig.ep.params["MIS_TAKEOFF_ALT"] == 5.0 and echoed["MIS_TAKEOFF_ALT"] == 5.0
     assert rig.ep.params["MPC_Z_P"] == 1.0 and echoed["MPC_Z_P"] == 1.0  # refused, unchanged
-    assert any("MPC_Z_P" in m.text for m in of_type(msgs, "STATUSTEXT"))
+    assert any("MPC_Z_P" in t for t in texts(msgs))
     c.send(c.codec.param_request_read_encode(1, 1, b"MIS_TAKEOFF_ALT", -1))
     c.send(c.codec.param_request_read_encode(1, 1, b"", 0))
     got = of_type(rig.step(), "PARAM_VALUE")
@@ -236,7 +236,9 @@ def test_offboard_needs_stream_and_loss_triggers_failsafe() -> None:
     msgs = rig.run(0.1)
     assert rig.acks(msgs) == [(mavlink.MAV_CMD_DO_SET_MODE,
                                mavlink.MAV_RESULT_TEMPORARILY_REJECTED)]
-    assert any("OFFBOARD" in m.text for m in of_type(msgs, "STATUSTEXT"))
+    # 57 characters: sent as two chunks of one STATUSTEXT and reassembled whole.
+    assert "Switching to OFFBOARD denied: no offboard setpoint stream" in texts(msgs)
+    assert [m.chunk_seq for m in of_type(msgs, "STATUSTEXT") if m.id] == [0, 1]
     rig.setpoint = PositionTarget.velocity_ned(0.0, 0.0, 0.0, yaw=0.0)
     rig.run(1.0)
     c.set_mode_px4(6)
@@ -246,7 +248,7 @@ def test_offboard_needs_stream_and_loss_triggers_failsafe() -> None:
     rig.setpoint = None  # stream stops: COM_OF_LOSS_T later the failsafe takes over
     msgs = rig.run(3.0)
     assert modes(of_type(msgs, "HEARTBEAT")) == ["OFFBOARD", "LOITER"]
-    assert any("Failsafe" in m.text for m in of_type(msgs, "STATUSTEXT"))
+    assert any("Failsafe" in t for t in texts(msgs))
 
 
 def test_offboard_body_and_ned_velocity_through_mavlink() -> None:
@@ -360,3 +362,13 @@ def test_event_loop_equals_per_step_loop() -> None:
         out.append((raw, rig.airframe.read_position_velocity()))
     assert len(out[0][0]) > 2000
     assert out[0] == out[1]
+
+
+def test_statustext_chunks() -> None:
+    from autopilot_emulator.mavlink_endpoint import _statustext_chunks
+
+    assert _statustext_chunks("short") == [b"short"]
+    assert _statustext_chunks("x" * 50) == [b"x" * 50]
+    assert _statustext_chunks("x" * 100) == [b"x" * 50, b"x" * 50, b""]
+    assert _statustext_chunks("y" * 120) == [b"y" * 50, b"y" * 50, b"y" * 20]
+    assert sum(map(len, _statustext_chunks("z" * 1000))) == 200

@@ -13,7 +13,7 @@ from autopilot_emulator.tlog import FIXED_EPOCH_US, read_records
 from scenarios.cli import main as cli_main
 from sim_bridge.bridge import replay
 from tests.data.record_fixtures import RECORDERS
-from tests.mavlink_helpers import DATA, modes, read_tlog, transitions
+from tests.mavlink_helpers import DATA, modes, read_tlog, texts, transitions
 
 ACCEPTED = mavlink.MAV_RESULT_ACCEPTED
 ARM = mavlink.MAV_CMD_COMPONENT_ARM_DISARM
@@ -30,8 +30,8 @@ def test_offboard_fixture_modes_acks_landed_states() -> None:
         (mavlink.MAV_CMD_NAV_TAKEOFF, ACCEPTED), (SET_MODE, ACCEPTED),
         (mavlink.MAV_CMD_NAV_LAND, ACCEPTED)]
     assert transitions([m.landed_state for m in log["EXTENDED_SYS_STATE"]]) == [1, 3, 2, 4, 1]
-    texts = [m.text for m in log["STATUSTEXT"]]
-    assert "Disarmed by auto-disarm after landing" in texts
+    said = texts(log["STATUSTEXT"])
+    assert "Disarmed by auto-disarm after landing" in said
     # The velocity square: the LOCAL_POSITION_NED trace (10 Hz, asked for) spans ~10 m.
     lpn = log["LOCAL_POSITION_NED"]
     assert max(m.x for m in lpn) == pytest.approx(10.0, abs=1.5)
@@ -70,13 +70,13 @@ def test_bad_input_fixture_acks_and_reasons_and_no_motion() -> None:
         (mavlink.MAV_CMD_REQUEST_MESSAGE, unsup), (mavlink.MAV_CMD_REQUEST_MESSAGE, ACCEPTED)]
     assert modes(log["HEARTBEAT"]) == ["LOITER"]
     assert not any(h.base_mode & 128 for h in log["HEARTBEAT"])
-    texts = [m.text for m in log["STATUSTEXT"]]
-    assert "Rejected 16 msgs (16 total, most bad_prefix)" in texts
-    assert "Rejected 20 msgs (36 total, most bad_command)" in texts
+    said = texts(log["STATUSTEXT"])
+    assert "Rejected 16 msgs (16 total, most bad_prefix)" in said
+    assert "Rejected 20 msgs (36 total, most bad_command)" in said
     for needle in ("vx is nan", "vx is inf", "MANUAL_CONTROL out of range", "OFFBOARD denied",
                    "neither 0 nor 1", "HEARTBEAT rate is fixed", "unknown 'NO_SUCH_PARAM'",
                    "MPC_XY_VEL_MAX: 500 outside"):
-        assert any(needle in t for t in texts), needle
+        assert any(needle in t for t in said), needle
     assert len(log["AUTOPILOT_VERSION"]) == 1  # the MAVLink 1 request was answered
     for m in log["LOCAL_POSITION_NED"]:
         assert math.hypot(m.x, m.y) < 0.01 and abs(m.z + 0.15) < 0.02

@@ -15,7 +15,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from autopilot_emulator.mavlink_client import MavClient
 from autopilot_emulator.messages import PositionTarget
 from tests.data.record_fixtures import bad_frames
-from tests.mavlink_helpers import ARM, Rig, of_type
+from tests.mavlink_helpers import ARM, Rig, texts
 
 
 def _hovering_offboard() -> Rig:
@@ -91,7 +91,7 @@ def test_garbage_does_not_change_the_trajectory_bit_for_bit() -> None:
     # Reported: a summary STATUSTEXT at most once per second, counts included.
     dirty.client.recv()
     msgs = dirty.client.received
-    summaries = [m.text for m in of_type(msgs, "STATUSTEXT") if m.text.startswith("Rejected")]
+    summaries = [t for t in texts(msgs) if t.startswith("Rejected")]
     assert 3 <= len(summaries) <= 5
 
 
@@ -137,10 +137,10 @@ def test_out_of_range_fields_are_rejected_with_reasons() -> None:
                                     mavlink.MAV_PARAM_TYPE_INT32))
     c.setpoint(PositionTarget.position_ned(20_000.0, 0.0, -5.0))
     msgs = rig.step()
-    texts = [m.text for m in of_type(msgs, "STATUSTEXT")]
-    assert sum("MANUAL_CONTROL out of range" in t for t in texts) == 2
-    assert any("COM_OBL_RC_ACT: 99 outside" in t for t in texts)
-    assert any("20000 m beyond" in t for t in texts)
+    said = texts(msgs)
+    assert sum("MANUAL_CONTROL out of range" in t for t in said) == 2
+    assert any("COM_OBL_RC_ACT: 99 outside" in t for t in said)
+    assert "Offboard setpoint rejected: x = 20000 m beyond 10000 m" in said
     assert rig.ep.params["COM_OBL_RC_ACT"] == 0.0
     assert rig.ep.rejected.counts == {"bad_manual_control": 2, "bad_param": 1,
                                       "bad_setpoint": 1}
