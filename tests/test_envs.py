@@ -229,3 +229,16 @@ def test_teleport_starts_around_the_target():
         assert 3.9 <= r <= 10.1
         starts.append(p)
     assert len({round(p[0], 1) for p in starts}) > 3  # different places each episode
+
+
+def test_target_noise_is_seeded_and_off_by_default():
+    def scalars(**kw):
+        env = gym.make("counterdrone/Counter3D-v0", scenario="thesis/ch6-model1", **kw)
+        o, _ = env.reset(seed=4)
+        return o["scalars"]
+
+    clean = scalars()
+    noisy = scalars(target_noise_m=0.5)
+    assert np.array_equal(noisy, scalars(target_noise_m=0.5))
+    assert not np.array_equal(clean, noisy)
+    assert np.abs(noisy[:3] - clean[:3]).max() < 3.0

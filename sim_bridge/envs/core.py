@@ -89,6 +89,9 @@ class EnvConfig:
     """Navigation goal reached within this distance, m (ours)."""
     grid_threshold_m: float = 1.0
     """Geofence grid drawn within this distance of a wall, m (Ch VI: 1, Ch V: 4)."""
+    target_noise_m: float = 0.0
+    """Std-dev of Gaussian noise on the target position the agent observes, m (the thesis
+    assumed it known perfectly; ours, per axis, drawn from the env's seeded generator)."""
     depth_range_m: float = 100.0
     """Depth range mapped onto the 0-255 nearness scale, m."""
     crop_height: int = 20

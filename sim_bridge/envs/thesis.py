@@ -109,6 +109,15 @@ class _ThesisEnv(MavlinkPilotEnv):
     def _goal_distance(self) -> float:
         return math.dist(self.learner_truth(), self.target_position())
 
+    def observed_target(self) -> tuple[float, float, float]:
+        """The target position as the agent is told it (with ``target_noise_m``)."""
+        t = self.target_position()
+        sigma = self.config.target_noise_m
+        if sigma <= 0.0:
+            return t
+        n = self.np_random.normal(0.0, sigma, 3)
+        return (t[0] + float(n[0]), t[1] + float(n[1]), t[2] + float(n[2]))
+
     def _reached(self) -> bool:
         return False
 
@@ -234,7 +243,7 @@ class Counter3DEnv(_ThesisEnv):
         d = self._wall_distances()
         img = obs.draw_geofence_grid(img, min(d[:4]), cfg.grid_threshold_m, top_m=d[5],
                                      bottom_m=-self.state.pos[2])
-        t = self.target_position()
+        t = self.observed_target()
         p = self.state.pos
         dx, dy, dz = t[0] - p[0], t[1] - p[1], t[2] - p[2]
         return {"image": img, "scalars": self._scalars([dx, dy, dz, math.sqrt(
@@ -304,7 +313,7 @@ class Counter2DEnv(_ThesisEnv):
         if cfg.detection and box is not None:
             full = obs.paint_box(full, box, cfg.dart_circles)
         crop = obs.center_crop(full, cfg.crop_height, cfg.crop_width)
-        t = self.target_position()
+        t = self.observed_target()
         psi, zeta = self.track_angles(t)
         img = np.vstack([obs.track_angle_bar(cfg.crop_width, psi), crop])
         d = self._wall_distances()
