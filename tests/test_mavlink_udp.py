@@ -23,6 +23,7 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
 from sim_bridge.bridge import replay
+from sim_bridge.frames import GeoOrigin
 from tests.data.record_fixtures import bad_frames
 from tests.mavlink_helpers import ARM
 
@@ -217,7 +218,7 @@ def test_burst_and_bad_input_over_udp_keep_it_flying(tmp_path: Path) -> None:
         c.command(ARM, 1.0)
         assert c.wait("COMMAND_ACK", 3.0, command=ARM).result == 0
         c.conn.mav.command_long_send(1, 1, mavlink.MAV_CMD_NAV_TAKEOFF, 0, *([math.nan] * 6),
-                                     488.0 + 3.0)
+                                     GeoOrigin().alt_m + 3.0)
         assert c.wait("COMMAND_ACK", 3.0, command=mavlink.MAV_CMD_NAV_TAKEOFF).result == 0
         time.sleep(5.0)  # climb to 3 m and settle in LOITER
         c.drain()

@@ -21,8 +21,10 @@ import threading
 import time
 from pathlib import Path
 
-GROUND_AMSL_M = 488.0
-"""Altitude of the hover scenario's origin (sim_bridge GeoOrigin default), m."""
+from sim_bridge.frames import GeoOrigin
+
+GROUND_AMSL_M = GeoOrigin().alt_m
+"""Altitude of the hover scenario's origin (the GeoOrigin default), m."""
 TAKEOFF_AGL_M = 3.0
 
 
