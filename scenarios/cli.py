@@ -40,7 +40,7 @@ def emit_json(obj: dict[str, Any], print_it: bool = True, path: Path | None = No
 def _cmd_validate_flight(args: argparse.Namespace) -> int:
     from scenarios.validate_flight import check, format_table, validate_flight
 
-    out = validate_flight(args.plot)
+    out = validate_flight(args.plot, tuple(args.wind), args.turbulence, args.seed)
     failed = [k for k, ok in check(out).items() if not ok]
     if not args.json:
         print(format_table(out))
@@ -229,6 +229,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="write PNG plots of each manoeuvre (setpoint vs response) to DIR")
     p.add_argument("--json-out", type=Path, default=None, metavar="FILE",
                    help="also write the JSON figures to FILE")
+    p.add_argument("--wind", type=float, nargs=3, default=(0.0, 0.0, 0.0),
+                   metavar=("N", "E", "D"), help="steady wind (air velocity, NED m/s)")
+    p.add_argument("--turbulence", type=int, default=0, choices=range(8), metavar="0-7",
+                   help="Dryden turbulence severity (3 light, 4 moderate, 6 severe)")
+    p.add_argument("--seed", type=int, default=0, help="turbulence seed")
     p.set_defaults(func=_cmd_validate_flight)
 
     p = sub.add_parser("bridge", help="run a scenario in real time with its MAVLink endpoint")

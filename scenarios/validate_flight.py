@@ -217,16 +217,26 @@ def _autopilot_rtf(seconds: float) -> float:
     return seconds / (time.perf_counter() - t)
 
 
-def validate_flight(plot_dir: Path | None = None) -> dict[str, object]:
-    """Fly every manoeuvre; return the figures (and write plots when asked)."""
+def validate_flight(plot_dir: Path | None = None,
+                    wind_ned_m_s: tuple[float, float, float] = (0.0, 0.0, 0.0),
+                    turbulence_severity: int = 0, seed: int = 0) -> dict[str, object]:
+    """Fly every manoeuvre; return the figures (and write plots when asked).
+
+    With wind and turbulence (JSBSim's atmosphere) the same manoeuvres measure disturbance
+    rejection; the acceptance bounds are stated for still air.
+    """
     wall0 = time.perf_counter()
-    sim = LockstepSim()
-    v = sim.add_vehicle(AirframeConfig())
+    sim = LockstepSim(seed=seed)
+    v = sim.add_vehicle(AirframeConfig(wind_ned_m_s=wind_ned_m_s,
+                                       turbulence_severity=turbulence_severity,
+                                       turbulence_seed=seed))
     c = ScriptedClient(sim, v)
     origin_alt = v.commander.origin.alt_m
     alt = 10.0
     out: dict[str, object] = {"fdm": "jsbsim:F450", "physics_hz": sim.physics_hz,
-                              "position_hz": sim.position_hz}
+                              "position_hz": sim.position_hz,
+                              "wind_ned_m_s": list(wind_ned_m_s),
+                              "turbulence_severity": turbulence_severity}
     plots: dict[str, tuple[Trace, str]] = {}
 
     # Takeoff to 10 m, then OFFBOARD position hold for 30 s.

@@ -65,6 +65,13 @@ class AirframeConfig:
     """Touchdown speed above which ground contact is a crash, m/s."""
     flip_tilt_deg: float = 100.0
     """Tilt from upright beyond which the vehicle counts as flipped, deg."""
+    wind_ned_m_s: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """Steady wind (the air's velocity) in NED, m/s (thesis limitation: it had none)."""
+    turbulence_severity: int = 0
+    """JSBSim MIL-F-8785C (Dryden) turbulence severity 0 (off) to 7; 3 light, 4 moderate, 6
+    severe. Seeded by ``turbulence_seed``."""
+    turbulence_seed: int = 0
+    """Seed of JSBSim's turbulence generator (deterministic for the same seed)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -114,6 +121,24 @@ def quiet_stdio() -> Iterator[None]:
             os.close(fd)
 
 
+def _set_weather(fdm: jsbsim.FGFDMExec, cfg: AirframeConfig) -> None:
+    """Steady wind and Dryden turbulence through JSBSim's own atmosphere model."""
+    wn, we, wd = cfg.wind_ned_m_s
+    if not all(math.isfinite(w) and abs(w) <= 30.0 for w in (wn, we, wd)):
+        raise ValueError(f"wind_ned_m_s {cfg.wind_ned_m_s} must be finite and within 30 m/s")
+    if not 0 <= cfg.turbulence_severity <= 7:
+        raise ValueError(f"turbulence_severity must be 0..7, got {cfg.turbulence_severity}")
+    fdm["atmosphere/wind-north-fps"] = wn * M_TO_FT
+    fdm["atmosphere/wind-east-fps"] = we * M_TO_FT
+    fdm["atmosphere/wind-down-fps"] = wd * M_TO_FT
+    if cfg.turbulence_severity:
+        fdm["simulation/randomseed"] = cfg.turbulence_seed
+        fdm["atmosphere/turb-type"] = 3  # MIL-F-8785C, Dryden spectrum
+        speed = math.sqrt(wn * wn + we * we) or 5.0
+        fdm["atmosphere/turbulence/milspec/windspeed_at_20ft_AGL-fps"] = speed * M_TO_FT
+        fdm["atmosphere/turbulence/milspec/severity"] = cfg.turbulence_severity
+
+
 class F450Airframe:
     """One JSBSim F450 FDM; the only thing it obeys is ``set_motor_commands``."""
 
@@ -141,6 +166,7 @@ class F450Airframe:
                 fdm[prop] = 0.0
             if not fdm.run_ic():
                 raise RuntimeError("jsbsim rejected the F450 initial conditions")
+            _set_weather(fdm, cfg)
         self.fdm = fdm
         self._run = fdm.run
         pm = fdm.get_property_manager()

@@ -15,6 +15,7 @@ Schema (all positions NED metres; ``start`` = [north, east, altitude above groun
                          cross_roads_x   (omit the table for open ground)
     [[box]]              category, north_m, east_m, size_x_m, size_y_m, height_m, yaw_deg
     [camera]             width, height, hfov_deg, max_range_m, pitch_deg
+    [wind]               north_m_s, east_m_s, down_m_s, turbulence_severity (0-7)
     [learner]            start, yaw_deg
     [[drone]]            role ("target" | "random" | "obstacle"), start, yaw_deg,
                          behaviour ("hover" | "random_walk" | "constant_altitude" | "path"),
@@ -74,6 +75,20 @@ class DroneSpec:
 
 
 @dataclass(frozen=True)
+class Wind:
+    """Weather of a scenario (JSBSim's atmosphere)."""
+
+    north_m_s: float = 0.0
+    """Steady wind towards north, m/s (the air's velocity)."""
+    east_m_s: float = 0.0
+    """Steady wind towards east, m/s."""
+    down_m_s: float = 0.0
+    """Steady wind downwards, m/s."""
+    turbulence_severity: int = 0
+    """Dryden turbulence severity 0 (off) .. 7 (3 light, 4 moderate, 6 severe)."""
+
+
+@dataclass(frozen=True)
 class Scenario:
     """A complete scenario."""
 
@@ -87,6 +102,7 @@ class Scenario:
     camera: CameraConfig = CameraConfig()
     learner: DroneSpec = DroneSpec()
     drones: tuple[DroneSpec, ...] = ()
+    wind: Wind = Wind()
     source: str = "<builtin>"
     extra: dict[str, Any] = field(default_factory=dict)
     """Tables this module does not interpret: ``env`` (environment settings) and ``train``
@@ -105,7 +121,7 @@ HOVER = Scenario(name="hover", description="One F450 on the ground at the origin
 
 # -- loading -------------------------------------------------------------------------------
 TOP_KEYS = {"name", "description", "seed", "catch_radius_m", "geofence", "neighbourhood", "box",
-            "camera", "learner", "drone", "env", "train"}
+            "camera", "learner", "drone", "env", "train", "wind"}
 
 
 def load_scenario(path: str | Path) -> Scenario:
@@ -155,12 +171,18 @@ def parse_scenario(data: dict[str, Any], src: str) -> Scenario:
         if isinstance(exc, ScenarioError):
             raise
         raise ScenarioError(f"{src}: key 'camera': {exc}") from None
+    wind = _dataclass_from(Wind, data.get("wind", {}), src, "wind")
+    if not 0 <= wind.turbulence_severity <= 7:
+        raise ScenarioError(f"{src}: key 'wind.turbulence_severity': must be 0..7, got "
+                            f"{wind.turbulence_severity}")
+    if max(abs(wind.north_m_s), abs(wind.east_m_s), abs(wind.down_m_s)) > 30.0:
+        raise ScenarioError(f"{src}: key 'wind': components must be within 30 m/s")
     learner = _drone(data.get("learner", {}), src, "learner", learner=True)
     drones = tuple(_drone(d, src, f"drone[{i}]")
                    for i, d in enumerate(_list_of_tables(data, "drone", src)))
     return Scenario(name=name, description=desc, seed=seed, catch_radius_m=catch,
                     geofence=fence, layout=layout, boxes=tuple(boxes), camera=camera,
-                    learner=learner, drones=drones, source=src,
+                    learner=learner, drones=drones, wind=wind, source=src,
                     extra={"env": data.get("env", {}), "train": data.get("train", {})})
 
 

@@ -18,10 +18,14 @@ from sim_bridge.traffic import TrafficPilot
 from sim_bridge.world import World
 
 
-def _config(spec: DroneSpec) -> AirframeConfig:
+def _config(spec: DroneSpec, scenario: Scenario, seed: int, sysid: int) -> AirframeConfig:
     n, e, alt = spec.start
+    w = scenario.wind
     return AirframeConfig(start_north_m=n, start_east_m=e, start_alt_m=alt,
-                          start_yaw_rad=math.radians(spec.yaw_deg))
+                          start_yaw_rad=math.radians(spec.yaw_deg),
+                          wind_ned_m_s=(w.north_m_s, w.east_m_s, w.down_m_s),
+                          turbulence_severity=w.turbulence_severity,
+                          turbulence_seed=seed * 1000 + sysid)
 
 
 class ScenarioSim:
@@ -34,12 +38,14 @@ class ScenarioSim:
         self.world = world if world is not None else scenario.build_world(self.seed)
         self.sim = LockstepSim(physics_hz=physics_hz, seed=self.seed)
         ls = scenario.learner
-        self.learner = self.sim.add_vehicle(_config(ls), sysid=1, airborne=ls.start[2] > 0)
+        self.learner = self.sim.add_vehicle(_config(ls, scenario, self.seed, 1), sysid=1,
+                                            airborne=ls.start[2] > 0)
         self.traffic: list[TrafficPilot] = []
         self.target: Vehicle | None = None
         rngs = np.random.default_rng(self.seed).spawn(max(1, len(scenario.drones)))
         for i, spec in enumerate(scenario.drones):
-            v = self.sim.add_vehicle(_config(spec), sysid=i + 2, airborne=spec.start[2] > 0)
+            v = self.sim.add_vehicle(_config(spec, scenario, self.seed, i + 2), sysid=i + 2,
+                                     airborne=spec.start[2] > 0)
             self.traffic.append(TrafficPilot(v, spec, rngs[i]))
             if spec.role == "target" and self.target is None:
                 self.target = v

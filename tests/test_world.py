@@ -312,3 +312,26 @@ def test_render_and_scenarios_commands(tmp_path):
     listed = json.loads(res.stdout.strip().splitlines()[-1])["scenarios"]
     assert {s["name"] for s in listed} == set(preset_names())
     assert all(set(s["obstacles"]) == {"house", "tree", "car", "pole", "cable"} for s in listed)
+
+
+def test_wind_and_turbulence_are_flown_through_and_seeded():
+    sc = _scenario(learner={"start": [0.0, 0.0, 10.0]},
+                   wind={"north_m_s": 6.0, "east_m_s": -3.0, "turbulence_severity": 4})
+
+    def track(seed):
+        ss = ScenarioSim(sc, seed=seed)
+        pts = []
+        for _ in range(8):
+            ss.run(1.0)
+            pts.append(ss.learner.airframe.read_position_velocity()[:3])
+        return pts, ss
+
+    a, ss = track(1)
+    b, _ = track(1)
+    c, _ = track(2)
+    assert a == b and a != c
+    assert max(math.dist(p, (0.0, 0.0, -10.0)) for p in a[2:]) < 0.3  # position hold
+    roll, pitch, _ = ss.learner.airframe.read_euler()
+    assert pitch > math.radians(0.5)  # leaning into the northerly wind (nose up)
+    with pytest.raises(ScenarioError, match="turbulence_severity"):
+        _scenario(wind={"turbulence_severity": 9})
