@@ -1,0 +1,346 @@
+"""DQN, Double DQN and DQfD learners over the JNN, for any env with the project's spaces.
+
+The agent only sees gymnasium spaces and observation dicts (``image``, ``scalars``); it knows
+nothing of the simulator.
+
+Targets (1-step, or n-step with the batch's ``rewards_n``/``discounts_n``):
+  DQN:  y = r + discount * max_a Q_target(s', a)
+  DDQN: y = r + discount * Q_target(s', argmax_a Q_online(s', a))
+where ``discount = gamma^k (1 - terminated)``. Loss: Huber(Q(s, a) - y) weighted by the
+importance weights. DQfD (Hester et al. 2018, thesis Eq. II.47) adds lambda_n times the n-step
+TD loss, lambda_e times the large-margin loss ``max_a [Q(s, a) + l(a_E, a)] - Q(s, a_E)`` on
+demonstration rows (l = margin where a != a_E, else 0) and lambda_l2 times the squared norm of
+the trainable parameters. Target network: soft update ``theta' <- tau theta + (1 - tau) theta'``
+after each gradient step when ``target_update < 1`` (keras-rl's convention), else a hard copy
+every ``int(target_update)`` gradient steps.
+"""
+
+from __future__ import annotations
+
+import copy
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+from agents.networks import JNN, NetworkConfig, build_jnn
+from agents.replay import Batch, ReplayBuffer
+
+
+@dataclass(frozen=True)
+class EpsilonSchedule:
+    """Linear annealed epsilon-greedy with warm-up (SPEC.md Table C-1)."""
+
+    start: float = 1.0
+    """Epsilon at step 0 (Table C-1: 1.0)."""
+    end: float = 0.1
+    """Epsilon after annealing (Table C-1: 0.1)."""
+    anneal_steps: int = 15_000
+    """Steps from ``start`` to ``end``, counted from step 0 as keras-rl does (Table C-1: 15,000)."""
+    warmup_steps: int = 180
+    """Uniformly random steps before learning begins (Table C-1: 180)."""
+
+    def value(self, step: int) -> float:
+        """Epsilon at environment step ``step`` (1.0 during warm-up)."""
+        if step < self.warmup_steps:
+            return 1.0
+        if self.anneal_steps <= 0:
+            return self.end
+        frac = min(1.0, step / self.anneal_steps)
+        return self.start + frac * (self.end - self.start)
+
+
+@dataclass(frozen=True)
+class DQNConfig:
+    """Learner settings; defaults from SPEC.md Table C-1 (DDQN, Adam 0.00025, tau 0.001)."""
+
+    double: bool = True
+    """Double DQN target (online net picks, target net evaluates) instead of DQN's max."""
+    gamma: float = 0.99
+    """Discount factor (Table C-1: 0.99); the memory stores discounts with the same value."""
+    lr: float = 0.00025
+    """Adam learning rate (Table C-1: 0.00025)."""
+    batch_size: int = 32
+    """Mini-batch size (ours: keras-rl's default 32)."""
+    target_update: float = 0.001
+    """< 1: soft update factor tau per gradient step (Table C-1: 0.001); >= 1: hard copy period."""
+    huber_delta: float = 1.0
+    """Huber loss threshold (ours: 1.0)."""
+    n_step_td: bool = False
+    """Plain TD loss on the batch's n-step fields instead of the 1-step ones."""
+    dqfd: bool = False
+    """Add the DQfD losses: n-step TD, large margin on demonstration rows, L2."""
+    lambda_n: float = 1.0
+    """Weight of the n-step TD loss in DQfD (Hester et al.: 1.0)."""
+    lambda_e: float = 1.0
+    """Weight of the large-margin imitation loss (Table C-1 Lam_2: 1)."""
+    lambda_l2: float = 1e-5
+    """Weight of the L2 loss on trainable parameters (Hester et al.: 1e-5)."""
+    large_margin: float = 0.8
+    """Margin l(a_E, a) for a != a_E (Table C-1: 0.8)."""
+    grad_clip_norm: float | None = None
+    """Clip the gradient's global norm to this value (None: no clipping, as keras-rl)."""
+    frozen_layers: tuple[str, ...] = ()
+    """JNN layers kept fixed (transfer learning; the thesis froze 'head')."""
+
+
+def td_targets(
+    rewards: torch.Tensor,
+    discounts: torch.Tensor,
+    next_q_online: torch.Tensor,
+    next_q_target: torch.Tensor,
+    double: bool,
+) -> torch.Tensor:
+    """r + discount * Q_target(s', a'), a' = argmax Q_online (double) or argmax Q_target."""
+    if double:
+        best = next_q_online.argmax(dim=1, keepdim=True)
+        bootstrap = next_q_target.gather(1, best).squeeze(1)
+    else:
+        bootstrap = next_q_target.max(dim=1).values
+    return rewards + discounts * bootstrap
+
+
+def large_margin_loss(q: torch.Tensor, expert_actions: torch.Tensor, margin: float) -> torch.Tensor:
+    """Per-row max_a [Q(s, a) + l(a_E, a)] - Q(s, a_E), l = margin off the expert action."""
+    margins = torch.full_like(q, margin)
+    margins.scatter_(1, expert_actions.view(-1, 1), 0.0)
+    q_expert = q.gather(1, expert_actions.view(-1, 1)).squeeze(1)
+    return (q + margins).max(dim=1).values - q_expert
+
+
+@torch.no_grad()
+def soft_update(target: nn.Module, source: nn.Module, tau: float) -> None:
+    """theta_target <- tau * theta_source + (1 - tau) * theta_target."""
+    for t, s in zip(target.parameters(), source.parameters(), strict=True):
+        t.lerp_(s, tau)
+
+
+@torch.no_grad()
+def hard_update(target: nn.Module, source: nn.Module) -> None:
+    """theta_target <- theta_source."""
+    target.load_state_dict(source.state_dict())
+
+
+def obs_to_tensors(
+    obs: Mapping[str, np.ndarray], batched: bool
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """(image, scalars) tensors from an observation dict; adds the batch axis when not batched."""
+    image = torch.as_tensor(np.asarray(obs["image"]))
+    scalars = torch.as_tensor(np.asarray(obs["scalars"], dtype=np.float32))
+    if not batched:
+        image, scalars = image.unsqueeze(0), scalars.unsqueeze(0)
+    return image, scalars
+
+
+@dataclass(frozen=True)
+class TrainStats:
+    """What one gradient step did."""
+
+    loss: float
+    """Total loss."""
+    td_loss: float
+    """Weighted mean Huber TD loss (1-step, or n-step with n_step_td)."""
+    n_step_loss: float
+    """Weighted mean n-step Huber loss (DQfD; 0 otherwise)."""
+    margin_loss: float
+    """Weighted batch mean of the large-margin loss, 0 on agent rows (DQfD; 0 otherwise)."""
+    l2_loss: float
+    """Squared norm of the trainable parameters times lambda_l2 (DQfD; 0 otherwise)."""
+    mean_q: float
+    """Mean Q(s, a) of the batch."""
+    td_errors: np.ndarray
+    """|Q(s, a) - y| per row, for the priority update."""
+
+
+class DQNAgent:
+    """Online and target JNN, Adam, targets and losses; ``act`` for epsilon-greedy or greedy."""
+
+    def __init__(
+        self,
+        observation_space: gym.Space,
+        action_space: gym.Space,
+        network: NetworkConfig | None = None,
+        config: DQNConfig | None = None,
+        seed: int = 0,
+    ) -> None:
+        self.config = config or DQNConfig()
+        self.network_config = network or NetworkConfig()
+        torch.manual_seed(seed)
+        self.q: JNN = build_jnn(observation_space, action_space, self.network_config)
+        self.target: JNN = copy.deepcopy(self.q)
+        self.target.requires_grad_(False)
+        self.n_actions = self.q.n_actions
+        self.gradient_steps = 0
+        self.frozen: tuple[str, ...] = ()
+        self.optimizer = self.make_optimizer()
+        if self.config.frozen_layers:
+            self.freeze(self.config.frozen_layers)
+
+    def make_optimizer(self) -> torch.optim.Adam:
+        """Adam over the trainable parameters only."""
+        params = [p for p in self.q.parameters() if p.requires_grad]
+        return torch.optim.Adam(params, lr=self.config.lr)
+
+    def freeze(self, layers: tuple[str, ...] | list[str]) -> None:
+        """Fix the parameters of ``layers`` (JNN layer names); rebuilds the optimizer."""
+        for name in layers:
+            self.q.layer(name).requires_grad_(False)
+        self.frozen = tuple(dict.fromkeys((*self.frozen, *layers)))
+        self.optimizer = self.make_optimizer()
+
+    # ------------------------------------------------------------------ acting
+    @torch.no_grad()
+    def q_values(self, obs: Mapping[str, np.ndarray]) -> np.ndarray:
+        """Q-values (n_actions,) of one observation."""
+        image, scalars = obs_to_tensors(obs, batched=False)
+        return self.q(image, scalars)[0].numpy()
+
+    def act(
+        self,
+        obs: Mapping[str, np.ndarray],
+        epsilon: float = 0.0,
+        rng: np.random.Generator | None = None,
+    ) -> int:
+        """Epsilon-greedy action (greedy when epsilon is 0; ties go to the lowest index)."""
+        if epsilon > 0.0:
+            if rng is None:
+                raise ValueError("epsilon > 0 needs an rng")
+            if rng.random() < epsilon:
+                return int(rng.integers(self.n_actions))
+        return int(np.argmax(self.q_values(obs)))
+
+    # ---------------------------------------------------------------- learning
+    def _bootstrap_q(
+        self, images: list[np.ndarray], scalars: list[np.ndarray]
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Online and target Q of several next-state sets in one forward pass each."""
+        image = torch.as_tensor(np.concatenate(images) if len(images) > 1 else images[0])
+        scal = torch.as_tensor(np.concatenate(scalars) if len(scalars) > 1 else scalars[0])
+        with torch.no_grad():
+            q_target = self.target(image, scal)
+            q_online = self.q(image, scal) if self.config.double else q_target
+        return q_online, q_target
+
+    def compute_loss(self, batch: Batch) -> tuple[torch.Tensor, TrainStats]:
+        """Loss of a batch and its statistics (no optimizer step)."""
+        cfg = self.config
+        b = len(batch.actions)
+        actions = torch.as_tensor(batch.actions, dtype=torch.int64)
+        weights = torch.as_tensor(batch.weights, dtype=torch.float32)
+        use_n = cfg.dqfd or cfg.n_step_td
+        use_1 = cfg.dqfd or not cfg.n_step_td
+        images, scalars = [], []
+        if use_1:
+            images.append(batch.next_image)
+            scalars.append(batch.next_scalars)
+        if use_n:
+            images.append(batch.next_image_n)
+            scalars.append(batch.next_scalars_n)
+        q_online_next, q_target_next = self._bootstrap_q(images, scalars)
+        q_all = self.q(*obs_to_tensors({"image": batch.image, "scalars": batch.scalars}, True))
+        q_sa = q_all.gather(1, actions.view(-1, 1)).squeeze(1)
+
+        def target(part: int, rewards: np.ndarray, discounts: np.ndarray) -> torch.Tensor:
+            sl = slice(part * b, (part + 1) * b)
+            return td_targets(
+                torch.as_tensor(rewards, dtype=torch.float32),
+                torch.as_tensor(discounts, dtype=torch.float32),
+                q_online_next[sl],
+                q_target_next[sl],
+                cfg.double,
+            )
+
+        if use_1:
+            y = target(0, batch.rewards, batch.discounts)
+        else:
+            y = target(0, batch.rewards_n, batch.discounts_n)
+        per_row = F.huber_loss(q_sa, y, reduction="none", delta=cfg.huber_delta)
+        td_loss = (weights * per_row).mean()
+        loss = td_loss
+        n_loss = margin = l2 = torch.zeros(())
+        if cfg.dqfd:
+            y_n = target(1, batch.rewards_n, batch.discounts_n)
+            n_rows = F.huber_loss(q_sa, y_n, reduction="none", delta=cfg.huber_delta)
+            n_loss = (weights * n_rows).mean()
+            demo = torch.as_tensor(batch.is_demo, dtype=torch.float32)
+            margin_rows = large_margin_loss(q_all, actions, cfg.large_margin) * demo
+            margin = (weights * margin_rows).mean()
+            l2 = sum(
+                (p.pow(2).sum() for p in self.q.parameters() if p.requires_grad),
+                torch.zeros(()),
+            )
+            loss = td_loss + cfg.lambda_n * n_loss + cfg.lambda_e * margin + cfg.lambda_l2 * l2
+        stats = TrainStats(
+            loss=float(loss.detach()),
+            td_loss=float(td_loss.detach()),
+            n_step_loss=float(n_loss.detach()),
+            margin_loss=float(margin.detach()),
+            l2_loss=float(cfg.lambda_l2 * l2.detach()) if cfg.dqfd else 0.0,
+            mean_q=float(q_sa.detach().mean()),
+            td_errors=(q_sa.detach() - y).abs().numpy(),
+        )
+        return loss, stats
+
+    def train_step(self, batch: Batch) -> TrainStats:
+        """One Adam step on ``batch``, then the target-network update."""
+        loss, stats = self.compute_loss(batch)
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        if self.config.grad_clip_norm is not None:
+            nn.utils.clip_grad_norm_(
+                [p for p in self.q.parameters() if p.requires_grad], self.config.grad_clip_norm
+            )
+        self.optimizer.step()
+        self.gradient_steps += 1
+        self.update_target()
+        return stats
+
+    def update_target(self) -> None:
+        """Soft update each step (target_update < 1) or hard copy every int(target_update)."""
+        tu = self.config.target_update
+        if tu < 1.0:
+            soft_update(self.target, self.q, tu)
+        elif self.gradient_steps % int(tu) == 0:
+            hard_update(self.target, self.q)
+
+    def learn(self, memory: ReplayBuffer, rng: np.random.Generator, step: int) -> TrainStats:
+        """Sample a batch, take a gradient step and refresh the sampled rows' priorities."""
+        batch = memory.sample(self.config.batch_size, rng, step)
+        stats = self.train_step(batch)
+        memory.update_priorities(batch.indices, stats.td_errors)
+        return stats
+
+    # ------------------------------------------------------------- persistence
+    def state_dict(self) -> dict[str, Any]:
+        """Online, target and optimizer state plus counters."""
+        return {
+            "q": self.q.state_dict(),
+            "target": self.target.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "gradient_steps": self.gradient_steps,
+            "frozen": list(self.frozen),
+        }
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        """Restore what ``state_dict`` returned."""
+        self.q.load_state_dict(state["q"])
+        self.target.load_state_dict(state["target"])
+        frozen = tuple(str(name) for name in state.get("frozen", ()))
+        if frozen:
+            self.freeze(frozen)
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.gradient_steps = int(state["gradient_steps"])
+
+
+def pretrain(
+    agent: DQNAgent, memory: ReplayBuffer, steps: int, rng: np.random.Generator
+) -> list[TrainStats]:
+    """DQfD pre-training: ``steps`` gradient steps on the memory (demonstrations) alone."""
+    if len(memory) == 0:
+        raise ValueError("pre-training needs demonstrations in the memory")
+    return [agent.learn(memory, rng, 0) for _ in range(steps)]
