@@ -172,6 +172,45 @@ def _hold_alt_velocity(vn: float, ve: float, down: float, yaw: float) -> Positio
     return PositionTarget(FRAME_LOCAL_NED, mask, 0.0, 0.0, down, vn, ve, 0.0, yaw=yaw)
 
 
+def counter3d_setpoint(cfg: EnvConfig, action: int, yaw: float, dash: bool = False
+                       ) -> PositionTarget:
+    """The Counter3D action table as a setpoint (shared by the env and the UDP agent)."""
+    if action == 0:
+        speed = cfg.forward_speed_m_s * (cfg.attack_speed_factor if dash else 1.0)
+        return PositionTarget.velocity_body(speed, 0.0, 0.0, yaw_rate=0.0)
+    if action == 1:
+        return PositionTarget.velocity_ned(0.0, 0.0, 0.0,
+                                           yaw=wrap_pi(yaw - math.radians(cfg.yaw_left_deg)))
+    if action == 2:
+        return PositionTarget.velocity_ned(0.0, 0.0, 0.0,
+                                           yaw=wrap_pi(yaw + math.radians(cfg.yaw_right_deg)))
+    if action in (3, 4):
+        vz = cfg.climb_speed_m_s if action == 3 else -cfg.climb_speed_m_s
+        return PositionTarget.velocity_ned(0.0, 0.0, vz, yaw=yaw)
+    raise ValueError(f"Counter3D action {action!r} not in 0..4")
+
+
+def counter3d_observation(cfg: EnvConfig, nearness: np.ndarray,
+                          box: tuple[int, int, int, int] | None, walls: tuple[float, ...],
+                          pos: tuple[float, float, float], target: tuple[float, float, float]
+                          ) -> dict[str, np.ndarray]:
+    """The Counter3D observation from the camera's full-size nearness image, the target's
+    box in that image (or None), the six geofence distances, own and target positions."""
+    img = nearness
+    src_wh = (img.shape[1], img.shape[0])
+    if (cfg.image_width, cfg.image_height) != src_wh:
+        img = obs.resize(img, cfg.image_width, cfg.image_height)
+    if cfg.detection and box is not None:
+        img = obs.paint_box(img, obs.scale_box(box, src_wh, (cfg.image_width, cfg.image_height)),
+                            cfg.dart_circles)
+    img = obs.draw_geofence_grid(img, min(walls[:4]), cfg.grid_threshold_m, top_m=walls[5],
+                                 bottom_m=-pos[2])
+    dx, dy, dz = target[0] - pos[0], target[1] - pos[1], target[2] - pos[2]
+    scalars = np.clip(np.array([dx, dy, dz, math.sqrt(dx * dx + dy * dy + dz * dz)],
+                               np.float32), -SCALAR_LIMIT, SCALAR_LIMIT)
+    return {"image": img, "scalars": scalars}
+
+
 class Counter3DEnv(_ThesisEnv):
     """Counter a drone in 3D (thesis Chapter VI; Chapter VII DRL-3D).
 
@@ -214,40 +253,13 @@ class Counter3DEnv(_ThesisEnv):
 
     def _setpoint(self, action: int) -> PositionTarget:
         cfg = self.config
-        yaw = self.state.yaw
-        if action == 0:
-            speed = cfg.forward_speed_m_s
-            if cfg.attack_mode and self._detected and self._dist < cfg.attack_distance_m:
-                speed *= cfg.attack_speed_factor
-            return PositionTarget.velocity_body(speed, 0.0, 0.0, yaw_rate=0.0)
-        if action == 1:
-            return PositionTarget.velocity_ned(0.0, 0.0, 0.0,
-                                               yaw=wrap_pi(yaw - math.radians(cfg.yaw_left_deg)))
-        if action == 2:
-            return PositionTarget.velocity_ned(0.0, 0.0, 0.0,
-                                               yaw=wrap_pi(yaw + math.radians(cfg.yaw_right_deg)))
-        vz = cfg.climb_speed_m_s if action == 3 else -cfg.climb_speed_m_s
-        return PositionTarget.velocity_ned(0.0, 0.0, vz, yaw=yaw)
+        dash = cfg.attack_mode and self._detected and self._dist < cfg.attack_distance_m
+        return counter3d_setpoint(cfg, action, self.state.yaw, dash)
 
     def _observe(self) -> dict[str, np.ndarray]:
-        cfg = self.config
-        img = self._depth()
-        src_wh = (img.shape[1], img.shape[0])
-        box = self._detect_box()
-        if (cfg.image_width, cfg.image_height) != src_wh:
-            img = obs.resize(img, cfg.image_width, cfg.image_height)
-        if cfg.detection and box is not None:
-            img = obs.paint_box(img, obs.scale_box(box, src_wh, (cfg.image_width,
-                                                                 cfg.image_height)),
-                                cfg.dart_circles)
-        d = self._wall_distances()
-        img = obs.draw_geofence_grid(img, min(d[:4]), cfg.grid_threshold_m, top_m=d[5],
-                                     bottom_m=-self.state.pos[2])
-        t = self.observed_target()
-        p = self.state.pos
-        dx, dy, dz = t[0] - p[0], t[1] - p[1], t[2] - p[2]
-        return {"image": img, "scalars": self._scalars([dx, dy, dz, math.sqrt(
-            dx * dx + dy * dy + dz * dz)])}
+        return counter3d_observation(self.config, self._depth(), self._detect_box(),
+                                     self._wall_distances(), self.state.pos,
+                                     self.observed_target())
 
     def _reward(self, out: StepOutcome, dist: float) -> float:
         r = rewards.reward_ch6(self.steps - 1, self._dist, dist, out.outcome == "caught")
