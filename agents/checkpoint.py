@@ -1,0 +1,81 @@
+"""Run folders and checkpoint files: atomic writes (temp file + rename) and lookup.
+
+A run folder ``runs/NAME/`` holds ``config.json``, ``metrics.csv``, ``rewards.csv``,
+``evaluations.csv`` and ``checkpoints/`` with ``last.pt`` (+ ``replay.npz``, for resuming) and
+``best.pt`` (best periodic greedy evaluation). A checkpoint is a torch file of plain types:
+``agent`` (DQNAgent.state_dict), ``network`` (NetworkConfig as a dict), ``image_shape``,
+``n_scalars``, ``n_actions``, ``config`` (the TrainConfig as a dict) and the loop state.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+import torch
+
+CHECKPOINT_DIR = "checkpoints"
+LAST = "last.pt"
+BEST = "best.pt"
+REPLAY = "replay.npz"
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` through a temp file in the same folder and a rename."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as fh:
+        fh.write(data)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    """Text version of ``atomic_write_bytes``."""
+    atomic_write_bytes(path, text.encode())
+
+
+def atomic_write_json(path: Path, obj: Any) -> None:
+    """Pretty JSON, atomically."""
+    atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=True) + "\n")
+
+
+def save_checkpoint(path: Path, payload: dict[str, Any]) -> None:
+    """torch.save ``payload`` to ``path`` atomically."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(payload, tmp)
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path: Path) -> dict[str, Any]:
+    """A checkpoint written by ``save_checkpoint`` (plain types only, weights_only)."""
+    payload: dict[str, Any] = torch.load(path, map_location="cpu", weights_only=True)
+    return payload
+
+
+def resolve_checkpoint(source: str | os.PathLike[str], which: str = "best") -> Path:
+    """A checkpoint file from a file path or a run folder (``best``, falling back to ``last``)."""
+    p = Path(source)
+    if p.is_file():
+        return p
+    folder = p / CHECKPOINT_DIR
+    if not folder.is_dir():
+        raise FileNotFoundError(f"{source}: neither a checkpoint file nor a run folder")
+    order = [BEST, LAST] if which == "best" else [LAST, BEST]
+    for name in order:
+        if (folder / name).is_file():
+            return folder / name
+    raise FileNotFoundError(f"{source}: no checkpoint in {folder}")
+
+
+def replay_file(run: str | os.PathLike[str]) -> Path:
+    """The saved replay memory of a run folder."""
+    p = Path(run)
+    path = p if p.suffix == ".npz" else p / CHECKPOINT_DIR / REPLAY
+    if not path.is_file():
+        raise FileNotFoundError(f"{run}: no saved replay memory at {path}")
+    return path
