@@ -125,7 +125,7 @@ def _cmd_render(args: argparse.Namespace) -> int:
     from sim_bridge.scenario_sim import ScenarioSim
 
     scenario = resolve(args.scenario)
-    ss = ScenarioSim(scenario, seed=args.seed)
+    ss = ScenarioSim(scenario, world_seed=args.seed)
     ss.run(args.settle)
     frame = ss.render()
     times = []

@@ -33,7 +33,13 @@ from autopilot_emulator.mavlink_endpoint import (
 )
 from autopilot_emulator.tlog import TlogWriter, read_records
 from sim_bridge.airframe import AirframeConfig
+from sim_bridge.camera import depth_to_nearness
+from sim_bridge.frames import wrap_pi
 from sim_bridge.lockstep import LockstepSim
+from sim_bridge.scenario import Scenario, episode_variant_from_env_table
+from sim_bridge.scenario_sim import ScenarioSim
+from sim_bridge.world_channel import WorldPublisher
+from sim_bridge.world_channel import encode as encode_world
 
 DEFAULT_URLS = ("udpout:127.0.0.1:14540", "udpout:127.0.0.1:14550")
 """PX4 SITL style: send to an offboard API on 14540 and a ground station on 14550."""
@@ -66,8 +72,12 @@ def build_scenario(name: str, seed: int = 0) -> LockstepSim:
 class SimLoop:
     """A lockstep simulation with one MAVLink endpoint per vehicle."""
 
-    def __init__(self, sim: LockstepSim, tlog: TlogWriter | None = None) -> None:
+    def __init__(self, sim: LockstepSim, tlog: TlogWriter | None = None,
+                 stepper: Any = None) -> None:
         self.sim = sim
+        self.stepper = stepper if stepper is not None else sim
+        """What advances one physics step: the LockstepSim, or a ScenarioSim (which first
+        lets its traffic pilots stream their setpoints)."""
         self.endpoints = [Endpoint(v.autopilot, v.airframe, tlog) for v in sim.vehicles]
         self.tlog = tlog
         self.poll_every = int(round(sim.physics_hz / sim.position_hz))
@@ -89,7 +99,7 @@ class SimLoop:
                 ep.poll(now)
             if now >= ep.next_telemetry_s:
                 ep.send_telemetry(now)
-        sim.step()
+        self.stepper.step()
 
     def run(self, seconds: float, every_step: Callable[[float], None] | None = None) -> None:
         """Advance ``seconds`` of simulated time; ``every_step(now)`` runs before each step.
@@ -113,7 +123,7 @@ class SimLoop:
         sim = self.sim
         eps = self.endpoints
         every = self.poll_every
-        sim_step = sim.step
+        sim_step = self.stepper.step
         dt = sim.dt
         end = sim.steps + n
         while sim.steps < end:
@@ -160,7 +170,16 @@ class BridgeConfig:
     signing_key: bytes | None = None
     """32-byte MAVLink 2 signing key: when set, unsigned or badly signed frames are rejected."""
     seed: int = 0
-    """Seed of the simulation's random sources."""
+    """Seed of the simulation's random sources (traffic, turbulence, the episode's start)."""
+    resolver: Callable[[str], Scenario] | None = None
+    """Turns a scenario name that is not built in into a Scenario (the CLI passes the preset
+    lookup); such scenarios run with their world, traffic and events."""
+    world_url: str | None = None
+    """``udpout:HOST:PORT`` of the world channel (camera + other drones), or None."""
+    world_hz: float = 10.0
+    """World-channel frame rate in simulated time, Hz."""
+    until_event: bool = False
+    """Stop at the learner's first catch, collision or geofence violation (an episode)."""
 
 
 @dataclass
@@ -170,6 +189,22 @@ class Bridge:
     config: BridgeConfig
     loop: SimLoop | None = None
     transports: list[UdpTransport] = field(default_factory=list)
+    scenario_sim: ScenarioSim | None = None
+    world: WorldPublisher | None = None
+    outcome: dict[str, Any] | None = None
+    """The learner's first event: kind, category, time, position (None while flying)."""
+
+    def _build(self) -> tuple[LockstepSim, ScenarioSim | None]:
+        cfg = self.config
+        if cfg.scenario in SCENARIOS:
+            return build_scenario(cfg.scenario, cfg.seed), None
+        if cfg.resolver is None:
+            raise ValueError(f"unknown scenario {cfg.scenario!r}; known: {', '.join(SCENARIOS)}")
+        spec = cfg.resolver(cfg.scenario)
+        world = spec.build_world()
+        spec = episode_variant_from_env_table(spec, world, np.random.default_rng(cfg.seed))
+        ss = ScenarioSim(spec, seed=cfg.seed, world=world)
+        return ss.sim, ss
 
     def open(self) -> list[str]:
         """Build the simulation and open the sockets; returns "where to connect" lines."""
@@ -178,11 +213,15 @@ class Bridge:
             raise ValueError(f"--speed must be a positive number, got {cfg.speed}")
         for url in cfg.urls:
             UdpTransport(url)  # validate every URL before opening any socket
-        sim = build_scenario(cfg.scenario, cfg.seed)
+        if cfg.world_url is not None:
+            self.world = WorldPublisher(cfg.world_url)
+            if not cfg.world_hz > 0:
+                raise ValueError(f"world_hz must be positive, got {cfg.world_hz}")
+        sim, self.scenario_sim = self._build()
         tlog = None
         if cfg.tlog is not None:
             tlog = TlogWriter.create(cfg.tlog, base_us=int(time.time() * 1e6))
-        self.loop = loop = SimLoop(sim, tlog)
+        self.loop = loop = SimLoop(sim, tlog, stepper=self.scenario_sim)
         ep = loop.endpoint(1)
         if cfg.signing_key is not None:
             ep.enable_signing(cfg.signing_key,
@@ -202,7 +241,52 @@ class Bridge:
                              f"MAVSDK 'udpin://0.0.0.0:{tr.port}', QGC/MAVProxy "
                              f"'udpin:0.0.0.0:{tr.port}'")
         ep.announce(f"{SCENARIO_TAG}{cfg.scenario}")
+        if self.world is not None:
+            if self.scenario_sim is None:
+                raise ValueError("the world channel needs a scenario with a world "
+                                 f"(not the built-in {cfg.scenario!r})")
+            self.world.open()
+            lines.append(f"world channel (camera + drones): udp {self.world.host}:"
+                         f"{self.world.port} at {cfg.world_hz:g} Hz, format in "
+                         "sim_bridge/world_channel.py")
         return lines
+
+    def _tick(self) -> None:
+        """After a physics step: world frames and episode events at their rates."""
+        ss = self.scenario_sim
+        if ss is None:
+            return
+        sim = ss.sim
+        steps = sim.steps
+        if self.outcome is None and steps % 5 == 0:
+            for ev in ss.events():
+                if ev.sysid == ss.learner.sysid:
+                    self.outcome = {"outcome": {"catch": "caught"}.get(ev.kind, ev.kind),
+                                    "category": ev.category, "time_s": ev.time_s,
+                                    "position_ned_m": list(ev.position_ned)}
+                    assert self.loop is not None
+                    self.loop.endpoint(1).announce(
+                        f"episode: {self.outcome['outcome']} {ev.category} at "
+                        f"t={ev.time_s:.2f}s")
+                    break
+        world = self.world
+        if world is not None:
+            every = max(1, int(round(sim.physics_hz / self.config.world_hz)))
+            if steps % every == 0:
+                world.send(self._world_frame(ss))
+
+    def _world_frame(self, ss: ScenarioSim) -> bytes:
+        af = ss.learner.airframe
+        n, e, d = af.read_position_velocity()[:3]
+        roll, pitch, yaw = af.read_euler()
+        frame = ss.render(rgb=False)
+        rng = ss.camera.config.max_range_m
+        near = depth_to_nearness(frame.depth_m, rng)
+        roles = {t.vehicle.sysid: t.spec.role for t in ss.traffic}
+        drones = [(v.sysid, roles.get(v.sysid, "random"),
+                   v.airframe.read_position_velocity()[:3])
+                  for v in ss.vehicles if v is not ss.learner]
+        return encode_world(ss.time_s, (n, e, d, roll, pitch, wrap_pi(yaw)), rng, near, drones)
 
     def run(self, should_stop: Callable[[], bool], duration_s: float | None = None) -> None:
         """Step the simulation in real time (x speed) until should_stop() or duration_s."""
@@ -221,7 +305,12 @@ class Bridge:
             steps = 0
             while sim.time_s + 0.5 * dt < target and steps < 500:
                 loop.step()
+                self._tick()
                 steps += 1
+                if self.outcome is not None and self.config.until_event:
+                    break
+            if self.outcome is not None and self.config.until_event:
+                break
             if duration_s is not None and sim.time_s + 0.5 * dt >= duration_s:
                 break
             if steps == 0:
@@ -248,11 +337,15 @@ class Bridge:
             "armed": cmd.armed,
             "position_ned_m": [n, e, d],
             "tlog_records": loop.tlog.records if loop.tlog is not None else 0,
+            "episode": self.outcome,
+            "world_frames_sent": self.world.sent if self.world is not None else 0,
         }
 
     def close(self) -> None:
         if self.loop is not None:
             self.loop.close()
+        if self.world is not None:
+            self.world.close()
 
 
 # -- replay ------------------------------------------------------------------------------

@@ -56,6 +56,13 @@ class CameraConfig:
             raise ValueError("max_range_m must be positive")
 
 
+def depth_to_nearness(depth_m: np.ndarray, max_range_m: float) -> np.ndarray:
+    """uint8 nearness image: 255 at 0 m, 0 at max_range_m and beyond (the environments'
+    and the world channel's depth encoding)."""
+    x = np.clip(depth_m * (1.0 / max_range_m), 0.0, 1.0)
+    return ((1.0 - x) * 255.0 + 0.5).astype(np.uint8)
+
+
 def _rot_from_quat(q: Quat) -> np.ndarray:
     w, x, y, z = q
     return np.array([

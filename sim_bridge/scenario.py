@@ -345,3 +345,60 @@ def check_placement(scenario: Scenario, world: World) -> None:
             if float(np.linalg.norm(pts[i] - pts[j])) < 2 * DRONE_RADIUS_M:
                 raise ScenarioError(f"{src}: key '{specs[j][0]}.start': overlaps "
                                     f"{specs[i][0]}")
+
+
+# -- per-episode variation -----------------------------------------------------------------
+def episode_variant(scenario: Scenario, world: World, rng: Any,
+                    target_x_range: tuple[float, float] | None = None,
+                    random_heading: bool = False, teleport: bool = False,
+                    teleport_radius_m: tuple[float, float] = (4.0, 10.0)) -> Scenario:
+    """The scenario with this episode's start drawn from ``rng`` (a numpy Generator):
+    the target's north position from ``target_x_range`` (its random-walk region moves with
+    it), a random learner heading, or a teleported learner start around the target, clear of
+    obstacles and inside the geofence (thesis Chapter VI)."""
+    import dataclasses
+
+    import numpy as np
+
+    ls = scenario.learner
+    n, e, alt = ls.start
+    yaw = ls.yaw_deg
+    if random_heading:
+        yaw = float(rng.uniform(-180.0, 180.0))
+    drones = list(scenario.drones)
+    if target_x_range is not None and drones and drones[0].role == "target":
+        t = drones[0]
+        tx = float(rng.uniform(*target_x_range))
+        region = t.region
+        if region is not None:
+            (x0, x1), ys = region
+            half = (x1 - x0) / 2
+            region = ((tx - half, tx + half), ys)
+        drones[0] = dataclasses.replace(t, start=(tx, t.start[1], t.start[2]), region=region)
+    if teleport and drones:
+        target = drones[0].start
+        fence = world.geofence
+        for _ in range(100):
+            r = float(rng.uniform(*teleport_radius_m))
+            a = float(rng.uniform(-math.pi, math.pi))
+            n, e = target[0] + r * math.cos(a), target[1] + r * math.sin(a)
+            if fence.violation(n, e, -alt) is not None:
+                continue
+            d, _ = world.nearest_obstacle(np.array([[n, e, -alt]]))
+            if d[0] > 1.5:
+                break
+        else:
+            raise ScenarioError(f"{scenario.source}: no obstacle-free teleport start found "
+                                "around the target")
+    learner = dataclasses.replace(ls, start=(n, e, alt), yaw_deg=yaw)
+    return dataclasses.replace(scenario, learner=learner, drones=tuple(drones))
+
+
+def episode_variant_from_env_table(scenario: Scenario, world: World, rng: Any) -> Scenario:
+    """episode_variant with the settings of the scenario's own ``[env]`` table."""
+    env = scenario.extra.get("env", {})
+    txr = env.get("target_x_range")
+    return episode_variant(scenario, world, rng, tuple(txr) if txr else None,
+                           bool(env.get("random_heading", False)),
+                           bool(env.get("teleport", False)),
+                           tuple(env.get("teleport_radius_m", (4.0, 10.0))))

@@ -32,10 +32,12 @@ class ScenarioSim:
     """One scenario instance; learner is sysid 1, traffic 2, 3, ... in file order."""
 
     def __init__(self, scenario: Scenario, seed: int | None = None, physics_hz: float = 250.0,
-                 world: World | None = None) -> None:
+                 world: World | None = None, world_seed: int | None = None) -> None:
+        """``seed`` drives traffic and turbulence (default: the scenario's seed); the world
+        layout is the scenario's own (its seed) unless ``world`` or ``world_seed`` is given."""
         self.scenario = scenario
         self.seed = scenario.seed if seed is None else seed
-        self.world = world if world is not None else scenario.build_world(self.seed)
+        self.world = world if world is not None else scenario.build_world(world_seed)
         self.sim = LockstepSim(physics_hz=physics_hz, seed=self.seed)
         ls = scenario.learner
         self.learner = self.sim.add_vehicle(_config(ls, scenario, self.seed, 1), sysid=1,

@@ -11,7 +11,6 @@ means" (thesis) and taken from the world. Nothing moves a drone but its motors.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from dataclasses import dataclass, field, fields
 from typing import Any
@@ -25,7 +24,7 @@ from autopilot_emulator.mavlink_endpoint import Endpoint, MemoryLink
 from autopilot_emulator.messages import MAIN_OFFBOARD, PositionTarget
 from sim_bridge.events import Event
 from sim_bridge.frames import quat_from_euler, wrap_pi
-from sim_bridge.scenario import DroneSpec, Scenario
+from sim_bridge.scenario import Scenario, episode_variant
 from sim_bridge.scenario_sim import ScenarioSim
 
 SETPOINT_PERIOD_S = 0.1
@@ -166,36 +165,8 @@ class MavlinkPilotEnv(gym.Env):  # type: ignore[type-arg]
     def _episode_scenario(self, rng: np.random.Generator) -> Scenario:
         """Per-episode start randomisation (heading, teleport, target position)."""
         cfg = self.config
-        sc = self.scenario
-        ls = sc.learner
-        n, e, alt = ls.start
-        yaw = ls.yaw_deg
-        if cfg.random_heading:
-            yaw = float(rng.uniform(-180.0, 180.0))
-        drones = list(sc.drones)
-        if cfg.target_x_range is not None and drones and drones[0].role == "target":
-            t = drones[0]
-            tx = float(rng.uniform(*cfg.target_x_range))
-            drones[0] = _moved(t, tx)
-        if cfg.teleport and drones:
-            n, e = self._teleport_start(rng, drones[0].start, alt)
-        learner = dataclasses.replace(ls, start=(n, e, alt), yaw_deg=yaw)
-        return dataclasses.replace(sc, learner=learner, drones=tuple(drones))
-
-    def _teleport_start(self, rng: np.random.Generator, target: tuple[float, float, float],
-                        alt: float) -> tuple[float, float]:
-        """A start around the target, clear of obstacles and inside the geofence."""
-        fence = self.world.geofence
-        for _ in range(100):
-            r = float(rng.uniform(*self.config.teleport_radius_m))
-            a = float(rng.uniform(-math.pi, math.pi))
-            n, e = target[0] + r * math.cos(a), target[1] + r * math.sin(a)
-            if fence.violation(n, e, -alt) is not None:
-                continue
-            d, _ = self.world.nearest_obstacle(np.array([[n, e, -alt]]))
-            if d[0] > 1.5:
-                return n, e
-        raise RuntimeError("no obstacle-free teleport start found around the target")
+        return episode_variant(self.scenario, self.world, rng, cfg.target_x_range,
+                               cfg.random_heading, cfg.teleport, cfg.teleport_radius_m)
 
     def _start(self, seed: int) -> None:
         rng = np.random.default_rng(seed)
@@ -322,13 +293,3 @@ class MavlinkPilotEnv(gym.Env):  # type: ignore[type-arg]
 
     def close(self) -> None:
         self.ss = None
-
-
-def _moved(spec: DroneSpec, north: float) -> DroneSpec:
-    start = (north, spec.start[1], spec.start[2])
-    region = spec.region
-    if region is not None:
-        (x0, x1), y = region
-        w = (x1 - x0) / 2
-        region = ((north - w, north + w), y)
-    return dataclasses.replace(spec, start=start, region=region)

@@ -13,13 +13,8 @@ import cv2
 import numpy as np
 
 from sim_bridge.camera import PinholeCamera
+from sim_bridge.camera import depth_to_nearness as depth_to_nearness  # re-exported
 from sim_bridge.frames import Quat
-
-
-def depth_to_nearness(depth_m: np.ndarray, max_range_m: float) -> np.ndarray:
-    """uint8 nearness image: 255 at 0 m, 0 at max_range_m and beyond."""
-    x = np.clip(depth_m * (1.0 / max_range_m), 0.0, 1.0)
-    return ((1.0 - x) * 255.0 + 0.5).astype(np.uint8)
 
 
 def center_crop(img: np.ndarray, height: int, width: int) -> np.ndarray:
