@@ -6,7 +6,8 @@ nothing of the simulator.
 Targets (1-step, or n-step with the batch's ``rewards_n``/``discounts_n``):
   DQN:  y = r + discount * max_a Q_target(s', a)
   DDQN: y = r + discount * Q_target(s', argmax_a Q_online(s', a))
-where ``discount = gamma^k (1 - terminated)``. Loss: Huber(Q(s, a) - y) weighted by the
+where ``discount = gamma^k (1 - terminated)`` comes with the batch (the memory's gamma, the one
+place the discount factor is set). Loss: Huber(Q(s, a) - y) weighted by the
 importance weights. DQfD (Hester et al. 2018, thesis Eq. II.47) adds lambda_n times the n-step
 TD loss, lambda_e times the large-margin loss ``max_a [Q(s, a) + l(a_E, a)] - Q(s, a_E)`` on
 demonstration rows (l = margin where a != a_E, else 0) and lambda_l2 times the squared norm of
@@ -61,8 +62,6 @@ class DQNConfig:
 
     double: bool = True
     """Double DQN target (online net picks, target net evaluates) instead of DQN's max."""
-    gamma: float = 0.99
-    """Discount factor (Table C-1: 0.99); the memory stores discounts with the same value."""
     lr: float = 0.00025
     """Adam learning rate (Table C-1: 0.00025)."""
     batch_size: int = 32

@@ -487,7 +487,6 @@ def train(
             ep_return, ep_steps = 0.0, 0
             ep_rewards: list[tuple[int, int, float]] = []
             terminated = truncated = False
-            epsilon = schedule.value(step)
             while True:
                 epsilon = schedule.value(step)
                 if step < schedule.warmup_steps:
@@ -645,7 +644,10 @@ def build_evaluate_parser() -> argparse.ArgumentParser:
 
 def main_evaluate(argv: Sequence[str] | None, make_env: EnvFactory) -> int:
     """``counterdrone evaluate``: greedy episodes of a checkpoint; exit status."""
-    args = build_evaluate_parser().parse_args(argv)
+    parser = build_evaluate_parser()
+    args = parser.parse_args(argv)
+    if args.episodes < 1:
+        parser.error("--episodes must be >= 1")
     path = resolve_checkpoint(args.source, args.which)
     payload = load_checkpoint(path)
     saved = payload["config"]

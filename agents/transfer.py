@@ -9,9 +9,13 @@
 
 from __future__ import annotations
 
+import dataclasses
 import os
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
+from typing import Any
 
+import gymnasium as gym
 import numpy as np
 
 from agents.checkpoint import load_checkpoint, replay_file, resolve_checkpoint
@@ -77,6 +81,49 @@ def load_filtered_replay(
     """An earlier run's replay memory (run folder or .npz), filtered."""
     transitions, episodes = memory_transitions(replay_file(source))
     return filter_transitions(transitions, episodes, flt or ReplayFilter())
+
+
+def record_episodes(
+    env: gym.Env,
+    policy: Callable[[Mapping[str, np.ndarray]], int],
+    episodes: int,
+    seed: int = 0,
+    first_episode_id: int = -1_000_000,
+) -> tuple[Transitions, dict[int, EpisodeRecord]]:
+    """Transitions of ``episodes`` episodes flown by ``policy`` (e.g. a scripted pilot).
+
+    Episode ``i`` resets with seed ``seed + i`` and gets id ``first_episode_id + i`` (negative
+    by default, apart from a run's own episode ids). Returns the table and the episode records,
+    ready for ``filter_transitions`` and ``train(demonstrations=...)``.
+    """
+    rows: list[tuple[Any, ...]] = []
+    records: dict[int, EpisodeRecord] = {}
+    for i in range(episodes):
+        eid = first_episode_id + i
+        obs, info = env.reset(seed=seed + i)
+        total, steps, done = 0.0, 0, False
+        while not done:
+            action = int(policy(obs))
+            nxt, reward, terminated, truncated, info = env.step(action)
+            rows.append((obs["image"], obs["scalars"], action, float(reward), nxt["image"],
+                         nxt["scalars"], bool(terminated), bool(truncated), eid))
+            total += float(reward)
+            steps += 1
+            done = bool(terminated or truncated)
+            obs = nxt
+        outcome = info.get("outcome")
+        records[eid] = EpisodeRecord(None if outcome is None else str(outcome), total, steps)
+    names = [f.name for f in dataclasses.fields(Transitions)]
+    columns = {name: np.asarray([r[k] for r in rows]) for k, name in enumerate(names)}
+    image_dtype = env.observation_space["image"].dtype  # type: ignore[index]
+    columns["image"] = columns["image"].astype(image_dtype)
+    columns["next_image"] = columns["next_image"].astype(image_dtype)
+    columns["scalars"] = columns["scalars"].astype(np.float32)
+    columns["next_scalars"] = columns["next_scalars"].astype(np.float32)
+    columns["reward"] = columns["reward"].astype(np.float32)
+    columns["action"] = columns["action"].astype(np.int64)
+    columns["episode_id"] = columns["episode_id"].astype(np.int64)
+    return Transitions(**columns), records
 
 
 def load_weights(

@@ -14,7 +14,7 @@ from agents.checkpoint import load_checkpoint
 from agents.dqn import DQNAgent, DQNConfig, EpsilonSchedule
 from agents.networks import NetworkConfig
 from agents.replay import PrioritizedReplayBuffer, ReplayConfig
-from agents.testing import GridChaseEnv, torch_threads
+from agents.testing import GridChaseEnv, expert_action, torch_threads
 from agents.train import TrainConfig, train
 from agents.transfer import (
     ReplayFilter,
@@ -22,6 +22,7 @@ from agents.transfer import (
     filter_transitions,
     load_filtered_replay,
     load_weights,
+    record_episodes,
 )
 
 IMG = (20, 20)
@@ -116,3 +117,29 @@ def test_training_from_an_earlier_run(tmp_path: Path) -> None:
     assert meta["n_demo"] == expected
     assert torch.equal(result.agent.q.head.weight, base_head["head.weight"])
     assert not torch.equal(result.agent.q.dense1.weight, base_head["dense1.weight"])
+
+
+def test_recorded_pilot_episodes_become_demonstrations() -> None:
+    table, records = record_episodes(GridChaseEnv(), expert_action, 5, seed=40)
+    assert len(records) == 5 and all(r.outcome == "caught" for r in records.values())
+    assert len(table) == sum(r.steps for r in records.values())
+    assert table.terminated.sum() == 5 and table.image.dtype == np.uint8
+    # returns of the records are the sums of the recorded rewards
+    for eid, rec in records.items():
+        assert table.reward[table.episode_id == eid].sum() == pytest.approx(rec.episode_return)
+    mem = PrioritizedReplayBuffer(ReplayConfig(capacity=200), IMG, 2)
+    mem.add_demonstrations(filter_transitions(table, records, ReplayFilter()))
+    assert mem.n_demo == len(table)
+
+
+def test_table_c1_defaults() -> None:
+    cfg = TrainConfig()
+    assert cfg.total_steps == 75_000 and cfg.pretrain_steps == 1000
+    assert (cfg.epsilon.start, cfg.epsilon.end) == (1.0, 0.1)
+    assert (cfg.epsilon.anneal_steps, cfg.epsilon.warmup_steps) == (15_000, 180)
+    assert cfg.replay.prioritized and cfg.replay.capacity == 100_000
+    assert (cfg.replay.alpha, cfg.replay.beta_start, cfg.replay.beta_end) == (0.6, 0.4, 0.4)
+    assert (cfg.dqn.large_margin, cfg.dqn.lambda_e) == (0.8, 1.0)
+    assert cfg.network.dueling and cfg.network.dueling_type == "avg"
+    assert (cfg.dqn.target_update, cfg.replay.gamma, cfg.dqn.lr) == (0.001, 0.99, 0.00025)
+    assert cfg.dqn.double
