@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 
 from pymavlink.dialects.v20 import common as mavlink
 
+from autopilot_emulator.control import GRAVITY_M_S2
 from autopilot_emulator.messages import (
     ACCEPTED,
     DENIED,
@@ -143,7 +144,6 @@ class Commander:
         self._ground_down = 0.0
         self._offboard_sp: PositionTarget | None = None
         self._offboard_time = -math.inf
-        self._offboard_first_time = -math.inf
         self._manual: _Sticks | None = None
         self._manual_time = -math.inf
         self._hold: tuple[float, float, float] | None = None
@@ -199,8 +199,9 @@ class Commander:
                 return self.disarm(now, force)
             return self._reject(DENIED, f"arm/disarm: param1 {p[0]} is neither 0 nor 1")
         if c == mavlink.MAV_CMD_DO_SET_MODE:
-            if math.isnan(p[1]) or math.isnan(p[2]):
-                return self._reject(DENIED, "set mode: main or sub mode is NaN")
+            if not (math.isfinite(p[0]) and math.isfinite(p[1]) and math.isfinite(p[2])):
+                return self._reject(DENIED, f"set mode: base/main/sub mode {p[0]}/{p[1]}/{p[2]} "
+                                    "not finite")
             if not int(p[0]) & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
                 return self._reject(UNSUPPORTED, "set mode: only PX4 custom modes are supported")
             state = NavState.from_px4(int(p[1]), int(p[2]))
@@ -268,6 +269,7 @@ class Commander:
         if not self.landed and not force:
             return self._reject(TEMPORARILY_REJECTED, "Disarming denied: not landed")
         self.armed = False
+        self._landed_timer = 0.0
         self._say(SEV_INFO, f"Disarmed by {reason}")
         return Result(ACCEPTED)
 
@@ -329,8 +331,6 @@ class Commander:
             self.counters.setpoints_rejected += 1
             return self._reject(DENIED, f"Offboard setpoint rejected: {reason}")
         self.counters.setpoints_accepted += 1
-        if not self.offboard_stream_ok(now):
-            self._offboard_first_time = now
         self._offboard_sp = sp
         self._offboard_time = now
         return Result(ACCEPTED)
@@ -356,10 +356,13 @@ class Commander:
                     return f"{name} is {value}"
                 if bit <= IGNORE_PZ and abs(value) > MAX_POSITION_M:
                     return f"{name} = {value:g} m beyond {MAX_POSITION_M:g} m"
+        if sp.frame == FRAME_BODY_NED:
+            # PX4: in BODY_NED only velocity and acceleration count; position is ignored.
+            used -= sum(1 for bit in (IGNORE_PX, IGNORE_PY, IGNORE_PZ) if not m & bit)
         if used == 0:
-            return "no position, velocity or acceleration component in use"
-        if sp.frame == FRAME_BODY_NED and (m & 0x7) != 0x7:
-            return "BODY_NED position setpoints are not supported (velocity only)"
+            return "no velocity or acceleration component in use" if \
+                sp.frame == FRAME_BODY_NED else \
+                "no position, velocity or acceleration component in use"
         return ""
 
     def set_manual_control(self, mc: ManualControl, now: float) -> Result:
@@ -402,8 +405,19 @@ class Commander:
         """Run failsafes and the land detector; return the controllers' setpoint."""
         self._now = now
         self.est = est
-        if self.crashed is not None or not self.armed:
+        if self.crashed is not None:
             self.landed = True
+            return ControlSetpoint("off")
+        if not self.armed:
+            # Disarmed: landed once at rest (a vehicle disarmed in the air is still falling).
+            if not self.landed:
+                at_rest = (abs(est.vel[2]) < self.params["LNDMC_Z_VEL_MAX"]
+                           and math.hypot(est.vel[0], est.vel[1])
+                           < self.params["LNDMC_XY_VEL_MAX"])
+                self._landed_timer = self._landed_timer + dt if at_rest else 0.0
+                if self._landed_timer >= self.params["LNDMC_TRIG_TIME"]:
+                    self.landed = True
+                    self._ground_down = est.pos[2]
             return ControlSetpoint("off")
         self._failsafes(now)
         sp = self._mode_setpoint(now, dt)
@@ -604,8 +618,8 @@ class Commander:
             hold_d = NAN
         self._climb_intent = stick_z > dz
         if state is NavState.ALTCTL:
-            ax, ay = heading_to_ned(9.80665 * math.tan(st.pitch * tilt),
-                                    9.80665 * math.tan(st.roll * tilt), est.yaw)
+            ax, ay = heading_to_ned(GRAVITY_M_S2 * math.tan(st.pitch * tilt),
+                                    GRAVITY_M_S2 * math.tan(st.roll * tilt), est.yaw)
             self._hold = (NAN, NAN, hold_d)
             return ControlSetpoint("position", pos=(NAN, NAN, hold_d), vel=(NAN, NAN, vz),
                                    acc=(ax, ay, NAN), yaw=self._yaw_sp, yawspeed=yawspeed)
@@ -642,7 +656,7 @@ class Commander:
             elif prm["COM_DISARM_PRFLT"] > 0 and not self._took_off and \
                     now - self._arm_time > prm["COM_DISARM_PRFLT"]:
                 self.disarm(now, reason="auto-disarm: no takeoff")
-            elif self._took_off and prm["COM_DISARM_LAND"] >= 0 and \
+            elif self._took_off and prm["COM_DISARM_LAND"] > 0 and \
                     now - self._landed_since > prm["COM_DISARM_LAND"]:
                 self.disarm(now, reason="auto-disarm after landing")
             return

@@ -27,8 +27,6 @@ from sim_bridge.frames import (
 )
 
 GRAVITY_M_S2 = 9.80665
-_NAN = float("nan")
-_isnan = math.isnan
 
 
 def _lowpass_alpha(cutoff_hz: float, dt: float) -> float:

@@ -62,6 +62,8 @@ class QuadXMixer:
         self.sat_pos: tuple[bool, bool, bool] = _NO_SAT
         self.sat_neg: tuple[bool, bool, bool] = _NO_SAT
         self.thrusts = (0.0, 0.0, 0.0, 0.0)
+        self.faults = 0
+        """Mixes refused for a NaN input (motors stopped)."""
 
     def set_thrust_model(self, thr_mdl_fac: float) -> None:
         if not 0.0 <= thr_mdl_fac <= 1.0:
@@ -96,6 +98,12 @@ class QuadXMixer:
         motor 0 mirrored in roll and pitch, motor 3 is motor 2 mirrored, so the roll/pitch
         parts are +-a and +-b; this runs every physics step.
         """
+        if not (thrust == thrust and roll == roll and pitch == pitch and yaw == yaw):
+            # A NaN control input (the state went non-finite before the health check saw
+            # it): stop the motors, deliberately and visibly, rather than let NaN through.
+            self.faults += 1
+            self.thrusts = (0.0, 0.0, 0.0, 0.0)
+            return 0.0, 0.0, 0.0, 0.0
         sat_pos = sat_neg = _NO_SAT
         a = roll * _R0 + pitch * _P0  # motor 0; motor 1 gets -a
         b = roll * _R2 + pitch * _P2  # motor 2; motor 3 gets -b

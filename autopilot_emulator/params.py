@@ -80,7 +80,6 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
     _f("MPC_LAND_SPEED", 0.7, 0.6, 4.0, "m/s", "PX4"),
     _f("MPC_LAND_ALT1", 10.0, 0.0, 122.0, "m", "PX4: below it AUTO.LAND slows to MPC_LAND_SPEED"),
     _f("MPC_HOLD_DZ", 0.1, 0.0, 1.0, "norm", "PX4: stick deadzone for hold"),
-    _f("MPC_YAWRAUTO_MAX", 45.0, 0.0, 360.0, "deg/s", "PX4: yaw rate limit in AUTO modes"),
     # Attitude control [mc_att_control_params.c].
     _f(
         "MC_ROLL_P", 6.5, 0.0, 12.0, "1/s",
@@ -132,7 +131,8 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
     _f("LNDMC_XY_VEL_MAX", 1.5, 0.0, 5.0, "m/s", "PX4"),
     _f("LNDMC_TRIG_TIME", 1.0, 0.1, 10.0, "s", "PX4"),
     _f("RTL_RETURN_ALT", 30.0, 0.0, 150.0, "m", "PX4 default 60; 30 suits the thesis geofence"),
-    _f("NAV_ACC_RAD", 2.0, 0.05, 200.0, "m", "PX4"),
+    _f("NAV_ACC_RAD", 2.0, 0.05, 200.0, "m",
+       "ours: RTL starts its descent within this of home (PX4's default is 10 m)"),
     _i("MAV_SYS_ID", 1, 1, 250, "-", "PX4"),
     _i("MAV_COMP_ID", 1, 1, 250, "-", "PX4"),
     _i("MAV_TYPE", 2, 0, 22, "enum", "PX4: 2 quadrotor"),

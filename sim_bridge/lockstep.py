@@ -11,8 +11,6 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 
-import numpy as np
-
 from autopilot_emulator.autopilot import Autopilot
 from autopilot_emulator.commander import VehicleEstimate
 from autopilot_emulator.params import Parameters
@@ -40,7 +38,8 @@ class LockstepSim:
         self.physics_hz = physics_hz
         self.position_hz = position_hz
         self.dt = 1.0 / physics_hz
-        self.rng = np.random.default_rng(seed)
+        self.seed = seed
+        """Seed of this simulation; random sources (traffic, turbulence) derive from it."""
         self.vehicles: list[Vehicle] = []
         self.steps = 0
 

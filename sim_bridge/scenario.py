@@ -384,8 +384,9 @@ def episode_variant(scenario: Scenario, world: World, rng: Any,
             n, e = target[0] + r * math.cos(a), target[1] + r * math.sin(a)
             if fence.violation(n, e, -alt) is not None:
                 continue
-            d, _ = world.nearest_obstacle(np.array([[n, e, -alt]]))
-            if d[0] > 1.5:
+            p = np.array([[n, e, -alt]])
+            d, _ = world.nearest_obstacle(p)
+            if d[0] > 1.5 and not world.inside_obstacle(p)[0]:
                 break
         else:
             raise ScenarioError(f"{scenario.source}: no obstacle-free teleport start found "

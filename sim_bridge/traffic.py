@@ -24,7 +24,7 @@ from autopilot_emulator.messages import NavState, PositionTarget
 from sim_bridge.lockstep import Vehicle
 from sim_bridge.scenario import DroneSpec
 
-SETPOINT_PERIOD_S = 0.1
+TRAFFIC_SETPOINT_PERIOD_S = 0.1
 """Setpoint stream period of a traffic pilot (10 Hz, above PX4's 2 Hz minimum)."""
 
 
@@ -49,11 +49,11 @@ class TrafficPilot:
         self.setpoints_sent = 0
 
     def update(self, now: float) -> None:
-        """Call every physics step (or more often than SETPOINT_PERIOD_S)."""
+        """Call every physics step (or more often than TRAFFIC_SETPOINT_PERIOD_S)."""
         if now + 1e-9 < self._next_setpoint:
             return
-        self._next_setpoint = now + SETPOINT_PERIOD_S
-        dt = SETPOINT_PERIOD_S
+        self._next_setpoint = now + TRAFFIC_SETPOINT_PERIOD_S
+        dt = TRAFFIC_SETPOINT_PERIOD_S
         spec = self.spec
         if spec.behaviour == "random_walk" and now + 1e-9 >= self._next_decision:
             self._next_decision = now + self.decision_period_s

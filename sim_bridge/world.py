@@ -418,5 +418,6 @@ def drone_mesh() -> list[tuple[str, o3d.geometry.TriangleMesh]]:
     return parts
 
 
-DRONE_RADIUS_M = 0.3
-"""Collision radius of an F450: motor-to-motor 0.45 m plus propeller tips (9.4 in)."""
+DRONE_RADIUS_M = 0.35
+"""Collision radius of an F450: half the 0.45 m motor-to-motor diagonal plus a 9.4 in
+propeller's 0.12 m radius (0.345 m, as the drone mesh)."""

@@ -249,7 +249,7 @@ def test_offboard_yaw_rate():
     (PositionTarget.velocity_ned(NAN, 0.0, 0.0), "nan"),
     (PositionTarget.velocity_ned(math.inf, 0.0, 0.0), "inf"),
     (PositionTarget.position_ned(1e6, 0.0, -5.0), "beyond"),
-    (PositionTarget(frame=8, type_mask=0xDF8, x=1.0), "BODY_NED position"),
+    (PositionTarget(frame=8, type_mask=0xDF8, x=1.0), "no velocity"),
 ])
 def test_bad_setpoints_are_rejected_with_reason_and_never_fly(sp, why):
     f = Flight()
@@ -321,3 +321,40 @@ def test_manual_control_loss_triggers_rc_failsafe():
     f.sim.run(0.6)
     assert f.cmd.nav_state is NavState.AUTO_RTL  # NAV_RCL_ACT 2: Return
     assert f.cmd.failsafe == "manual control lost"
+
+
+def test_body_ned_position_fields_are_ignored_as_in_px4():
+    f = Flight()
+    _offboard(f)
+    sp = PositionTarget(frame=8, type_mask=0x5C0, x=50.0, y=50.0, z=-50.0, vx=1.0)
+    assert f.setpoint(sp).accepted
+    f.client.fly(3.0, lambda t: sp)
+    assert f.vel()[0] == pytest.approx(1.0, abs=0.1) and -f.pos()[2] < 11.0
+
+
+@pytest.mark.parametrize("params", [(math.nan, 6.0, 0.0), (1.0, math.inf, 0.0),
+                                    (1.0, 6.0, -math.inf)])
+def test_set_mode_with_non_finite_params_is_denied_not_raised(params):
+    """Regression: int(NaN) / int(inf) raised and the command went un-ACKed."""
+    f = Flight()
+    res = f.command(176, *params)
+    assert res.result == DENIED and "not finite" in res.reason
+
+
+def test_disarmed_in_the_air_is_not_landed_until_at_rest():
+    """Regression: any disarm set landed=True, so arming mid-fall was accepted."""
+    f = Flight()
+    f.takeoff(20.0)
+    assert f.command(ARM, 0.0, FORCE_MAGIC).accepted
+    f.sim.run(0.5)
+    assert not f.cmd.landed
+    assert f.command(ARM, 1.0).result == TEMPORARILY_REJECTED
+
+
+def test_com_disarm_land_zero_disables_auto_disarm():
+    f = Flight({"COM_DISARM_LAND": 0.0})
+    f.takeoff(3.0)
+    assert f.command(LAND).accepted
+    assert f.sim.run_until(lambda: f.cmd.landed, 20.0)
+    f.sim.run(5.0)
+    assert f.cmd.armed

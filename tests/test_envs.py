@@ -242,3 +242,34 @@ def test_target_noise_is_seeded_and_off_by_default():
     assert np.array_equal(noisy, scalars(target_noise_m=0.5))
     assert not np.array_equal(clean, noisy)
     assert np.abs(noisy[:3] - clean[:3]).max() < 3.0
+
+
+
+def test_navigation_yaw_rel_is_zero_at_every_reset():
+    """Regression: the reset observation used the previous episode's start yaw."""
+    env = gym.make("counterdrone/Navigation-v0", scenario="thesis/ch4-nav-0drones",
+                   random_heading=True)
+    for seed in (1, 2, 3):
+        o, _ = env.reset(seed=seed)
+        assert o["scalars"][9] == pytest.approx(0.0, abs=1e-3)
+
+
+def test_detection_needs_the_target_visible():
+    from scenarios.presets import resolve
+    from sim_bridge.scenario import parse_scenario
+
+    sc = resolve("thesis/ch6-model2")
+    env = gym.make("counterdrone/Counter3D-v0", scenario=sc).unwrapped
+    o, info = env.reset(seed=0)
+    assert info["detected"] and (o["image"] == 255).sum() > 0
+    data = {"name": "occluded", "seed": 1,
+            "box": [{"category": "house", "north_m": 5.0, "east_m": 0.0, "size_x_m": 1.0,
+                     "size_y_m": 8.0, "height_m": 12.0}],
+            "learner": {"start": [0.0, 0.0, 4.0]},
+            "env": {"kind": "counter3d", "image_width": 84, "image_height": 84,
+                    "detection": True},
+            "drone": [{"role": "target", "start": [11.0, 0.0, 5.0]}]}
+    hidden = gym.make("counterdrone/Counter3D-v0",
+                      scenario=parse_scenario(data, "occluded.toml")).unwrapped
+    _, info = hidden.reset(seed=0)
+    assert not info["detected"]  # the centre projects into the image, but a wall hides it

@@ -80,3 +80,11 @@ def test_thrust_shifted_to_keep_attitude_authority():
 def test_bad_thrust_model_rejected():
     with pytest.raises(ValueError):
         QuadXMixer(1.5)
+
+
+@pytest.mark.parametrize("f", [0.0, 0.6])
+def test_nan_input_stops_the_motors_and_is_counted(f):
+    m = QuadXMixer(f)
+    for args in [(math.nan, 0.0, 0.0, 0.0), (0.3, math.nan, 0.0, 0.0), (0.3, 0.0, 0.0, math.nan)]:
+        assert m.mix(*args) == (0.0, 0.0, 0.0, 0.0)
+    assert m.faults == 3

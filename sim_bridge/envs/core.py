@@ -22,9 +22,10 @@ from pymavlink.dialects.v20 import common as mavlink
 from autopilot_emulator.mavlink_client import MavClient
 from autopilot_emulator.mavlink_endpoint import Endpoint, MemoryLink
 from autopilot_emulator.messages import MAIN_OFFBOARD, PositionTarget
+from sim_bridge.camera import Frame
 from sim_bridge.events import Event
 from sim_bridge.frames import quat_from_euler, wrap_pi
-from sim_bridge.scenario import Scenario, episode_variant
+from sim_bridge.scenario import Scenario, check_placement, episode_variant
 from sim_bridge.scenario_sim import ScenarioSim
 
 SETPOINT_PERIOD_S = 0.1
@@ -157,6 +158,7 @@ class MavlinkPilotEnv(gym.Env):  # type: ignore[type-arg]
         self.render_mode = render_mode
         self.world = scenario.build_world()
         self.ss: ScenarioSim | None = None
+        self._frame: Frame | None = None
         self.state = LearnerState()
         self.steps = 0
         self.mavlink_stats = {"sent": 0, "received": 0}
@@ -171,6 +173,7 @@ class MavlinkPilotEnv(gym.Env):  # type: ignore[type-arg]
     def _start(self, seed: int) -> None:
         rng = np.random.default_rng(seed)
         scenario = self._episode_scenario(rng)
+        check_placement(scenario, self.world)
         self.ss = ss = ScenarioSim(scenario, seed=seed, world=self.world)
         self.endpoint = Endpoint(ss.learner.autopilot, ss.learner.airframe)
         link = MemoryLink()

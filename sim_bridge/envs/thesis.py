@@ -78,6 +78,7 @@ class _ThesisEnv(MavlinkPilotEnv):
         super().reset(seed=seed)
         episode_seed = int(self.np_random.integers(0, 2**31 - 1))
         self._start(episode_seed)
+        self._on_start()
         self._dist = self._goal_distance()
         observation = self._observe()
         return observation, self._info(StepOutcome())
@@ -106,6 +107,9 @@ class _ThesisEnv(MavlinkPilotEnv):
         return observation, float(reward), terminated, truncated, self._info(out)
 
     # -- pieces ---------------------------------------------------------------------------
+    def _on_start(self) -> None:
+        """Hook after an episode's flight started, before its first observation."""
+
     def _goal_distance(self) -> float:
         return math.dist(self.learner_truth(), self.target_position())
 
@@ -139,14 +143,21 @@ class _ThesisEnv(MavlinkPilotEnv):
 
     def _depth(self) -> np.ndarray:
         assert self.ss is not None
-        frame = self.ss.render(rgb=False)
+        self._frame = frame = self.ss.render(rgb=False)
         return obs.depth_to_nearness(frame.depth_m, self.config.depth_range_m)
 
     def _detect_box(self) -> tuple[int, int, int, int] | None:
-        """The target's box in the camera image from its ground-truth projection."""
-        assert self.ss is not None
-        box = obs.projected_box(self.ss.camera, self.target_position(), self.learner_truth(),
+        """The target's box in the camera image from its ground-truth projection, when some
+        of the target is visible in the frame just rendered (not hidden behind a house)."""
+        ss = self.ss
+        assert ss is not None
+        box = obs.projected_box(ss.camera, self.target_position(), self.learner_truth(),
                                 self.learner_quat())
+        if box is not None and ss.target is not None and self._frame is not None:
+            others = [v for v in ss.vehicles if v is not ss.learner]
+            k = others.index(ss.target)
+            if not (self._frame.drone_index == k).any():
+                box = None  # occluded
         self._detected = box is not None
         return box
 
@@ -154,7 +165,9 @@ class _ThesisEnv(MavlinkPilotEnv):
         return self.world.geofence.distances(*self.state.pos)
 
     def _scalars(self, values: list[float]) -> np.ndarray:
-        return np.clip(np.array(values, np.float32), -SCALAR_LIMIT, SCALAR_LIMIT)
+        """float32, clipped into the space; NaN (a non-finite crash state) reads as 0."""
+        a = np.nan_to_num(np.array(values, np.float32), nan=0.0)
+        return np.clip(a, -SCALAR_LIMIT, SCALAR_LIMIT)
 
     def _setpoint(self, action: int) -> PositionTarget:
         raise NotImplementedError
@@ -379,12 +392,9 @@ class NavigationEnv(_ThesisEnv):
     def image_shape(self) -> tuple[int, int]:
         return (self.config.crop_height, self.config.crop_width)
 
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None
-              ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    def _on_start(self) -> None:
         self._cmd_vel = [0.0, 0.0]
-        out = super().reset(seed=seed, options=options)
         self._yaw0 = self.state.yaw
-        return out
 
     def target_position(self) -> tuple[float, float, float]:
         g = self.config.goal
@@ -416,7 +426,7 @@ class NavigationEnv(_ThesisEnv):
         g = cfg.goal
         dx, dy = g[0] - p[0], g[1] - p[1]
         d = self._wall_distances()
-        yaw_rel = wrap_pi(self.state.yaw - getattr(self, "_yaw0", self.state.yaw))
+        yaw_rel = wrap_pi(self.state.yaw - self._yaw0)
         return {"image": crop, "scalars": self._scalars(
             [self._cmd_vel[0], self._cmd_vel[1], dx, dy, math.hypot(dx, dy), d[0], d[1], d[2],
              d[3], yaw_rel])}
