@@ -7,7 +7,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed-stamp
 DEMO_OUT ?= out/demo
 
-.PHONY: demo test lint typecheck clean venv
+.PHONY: demo validate test lint typecheck clean venv
 
 venv: $(STAMP)
 
@@ -22,7 +22,15 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -c 'import open3d, jsbsim, pymavlink, torch, gymnasium, cv2, filterpy'
 	touch $(STAMP)
 
+DEMO_AGENT ?= $(shell test -f agents/pretrained/ch6-model1.pt && echo pretrained:ch6-model1 || echo direct)
+
+# The main job: the real-time bridge plus an agent over MAVLink/UDP, 10 episodes.
 demo: $(STAMP)
+	$(BIN)/counterdrone demo --scenario thesis/ch6-model1 --episodes 10 --agent $(DEMO_AGENT) \
+		--out $(DEMO_OUT)
+
+# The flight-core validation table and plots.
+validate: $(STAMP)
 	$(BIN)/counterdrone validate-flight --plot $(DEMO_OUT)/validate-flight \
 		--json-out $(DEMO_OUT)/validate-flight.json
 

@@ -68,9 +68,13 @@ def _cmd_bridge(args: argparse.Namespace) -> int:
             print(f"--signing-key: need 32 bytes (64 hex digits), got {len(key)}",
                   file=sys.stderr)
             return 2
+    from scenarios.presets import resolve
+
     cfg = BridgeConfig(scenario=args.scenario, speed=args.speed,
                        urls=tuple(args.mavlink or DEFAULT_URLS), tlog=args.tlog,
-                       signing_key=key, seed=args.seed)
+                       signing_key=key, seed=args.seed, resolver=resolve,
+                       world_url=args.world, world_hz=args.world_hz,
+                       until_event=args.until_event)
     bridge = Bridge(cfg)
     stop = {"flag": False}
 
@@ -81,7 +85,7 @@ def _cmd_bridge(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, on_signal)
     try:
         lines = bridge.open()
-    except (ValueError, OSError) as exc:
+    except (ValueError, OSError) as exc:  # ScenarioError is a ValueError
         print(f"bridge: {exc}", file=sys.stderr)
         bridge.close()
         return 2
@@ -104,9 +108,10 @@ def _cmd_bridge(args: argparse.Namespace) -> int:
 
 
 def _cmd_replay(args: argparse.Namespace) -> int:
+    from scenarios.presets import resolve
     from sim_bridge.bridge import replay
 
-    out = replay(args.tlog, args.scenario)
+    out = replay(args.tlog, args.scenario, resolver=resolve)
     if not args.json:
         for key, value in out.items():
             print(f"{key:28s} {value}")
@@ -216,6 +221,22 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from scenarios.demo import demo
+
+    policy = None
+    name = "direct"
+    if args.agent != "direct":
+        from agents.train import load_policy  # the DQN agent (trained by this code)
+
+        policy = load_policy(args.agent)
+        name = args.agent
+    result = demo(args.scenario, args.episodes, args.out, args.speed, policy, name,
+                  args.max_time)
+    emit_json({k: v for k, v in result.items() if k != "results"}, print_it=args.json)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="counterdrone",
@@ -237,7 +258,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_validate_flight)
 
     p = sub.add_parser("bridge", help="run a scenario in real time with its MAVLink endpoint")
-    p.add_argument("--scenario", default="hover", help="scenario name (default: hover)")
+    p.add_argument("--scenario", default="hover",
+                   help="scenario: hover (built in) or a preset name / .toml path")
     p.add_argument("--speed", type=float, default=1.0,
                    help="simulated seconds per wall-clock second (default 1)")
     p.add_argument("--mavlink", action="append", metavar="URL",
@@ -250,6 +272,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, default=None, metavar="S",
                    help="stop after this much simulated time")
     p.add_argument("--seed", type=int, default=0, help="simulation seed")
+    p.add_argument("--world", default=None, metavar="URL",
+                   help="udpout:HOST:PORT for the world channel (learner camera + other "
+                   "drones; format in sim_bridge/world_channel.py)")
+    p.add_argument("--world-hz", type=float, default=10.0, help="world-channel frame rate")
+    p.add_argument("--until-event", action="store_true",
+                   help="stop at the learner's first catch, collision or geofence event")
     p.add_argument("--json", action="store_true", help="print one JSON summary as last line")
     p.set_defaults(func=_cmd_bridge)
 
@@ -284,6 +312,17 @@ def build_parser() -> argparse.ArgumentParser:
                    help="only these environments (repeatable)")
     p.add_argument("--json", action="store_true", help="print one JSON object as last line")
     p.set_defaults(func=_cmd_bench)
+
+    p = sub.add_parser("demo", help="bridge + agent over UDP: fly episodes, print the outcome")
+    p.add_argument("--scenario", default="thesis/ch6-model1")
+    p.add_argument("--episodes", type=int, default=10)
+    p.add_argument("--agent", default="direct",
+                   help="direct, a run directory, a checkpoint or pretrained:NAME")
+    p.add_argument("--speed", type=float, default=4.0, help="bridge speed (x real time)")
+    p.add_argument("--max-time", type=float, default=60.0, help="episode limit, simulated s")
+    p.add_argument("--out", type=Path, default=Path("out/demo"))
+    p.add_argument("--json", action="store_true", help="print one JSON object as last line")
+    p.set_defaults(func=_cmd_demo)
 
     p = sub.add_parser("scenarios", help="list the scenario presets")
     p.add_argument("--json", action="store_true", help="print one JSON object as last line")

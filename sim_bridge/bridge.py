@@ -45,6 +45,9 @@ DEFAULT_URLS = ("udpout:127.0.0.1:14540", "udpout:127.0.0.1:14550")
 """PX4 SITL style: send to an offboard API on 14540 and a ground station on 14550."""
 SIGNING_EPOCH_S = 1_420_070_400
 """MAVLink 2 signing timestamps count 10 us units from 2015-01-01T00:00:00Z."""
+EVENT_GRACE_S = 0.5
+"""With until_event, the bridge runs this much simulated time past the event so that its
+STATUSTEXT and the final telemetry reach the clients."""
 SCENARIO_TAG = "scenario: "
 """Prefix of the STATUSTEXT the bridge sends at t = 0 naming its scenario (read by replay)."""
 
@@ -240,7 +243,8 @@ class Bridge:
                 lines.append(f"{url}  ({profile} link): the bridge sends there; listen with "
                              f"MAVSDK 'udpin://0.0.0.0:{tr.port}', QGC/MAVProxy "
                              f"'udpin:0.0.0.0:{tr.port}'")
-        ep.announce(f"{SCENARIO_TAG}{cfg.scenario}")
+        ep.announce(f"{SCENARIO_TAG}{cfg.scenario}" + (
+            f" seed={cfg.seed}" if self.scenario_sim is not None else ""))
         if self.world is not None:
             if self.scenario_sim is None:
                 raise ValueError("the world channel needs a scenario with a world "
@@ -307,10 +311,9 @@ class Bridge:
                 loop.step()
                 self._tick()
                 steps += 1
-                if self.outcome is not None and self.config.until_event:
-                    break
-            if self.outcome is not None and self.config.until_event:
-                break
+            if self.outcome is not None and self.config.until_event and \
+                    sim.time_s >= self.outcome["time_s"] + EVENT_GRACE_S:
+                break  # the episode's STATUSTEXT has had time to reach the clients
             if duration_s is not None and sim.time_s + 0.5 * dt >= duration_s:
                 break
             if steps == 0:
@@ -359,7 +362,8 @@ def _vehicle_sysid(decoder: Any, records: list[tuple[int, bytes]]) -> int:
     raise ValueError("tlog holds no autopilot HEARTBEAT")
 
 
-def replay(path: Path | str, scenario: str | None = None) -> dict[str, Any]:
+def replay(path: Path | str, scenario: str | None = None,
+           resolver: Callable[[str], Scenario] | None = None) -> dict[str, Any]:
     """Re-simulate a recorded session: feed its incoming frames at their recorded times.
 
     Returns the figures, including ``max_position_deviation_m`` between each recorded
@@ -375,6 +379,7 @@ def replay(path: Path | str, scenario: str | None = None) -> dict[str, Any]:
     incoming: list[tuple[int, bytes]] = []
     recorded_pos: dict[int, list[tuple[float, float, float]]] = {}
     found_scenario = None
+    found_seed: int | None = None
     for t_us, frame in records:
         msg = decoder.decode(bytearray(frame))
         if msg.get_srcSystem() == sysid and msg.get_srcComponent() == COMPID:
@@ -382,12 +387,26 @@ def replay(path: Path | str, scenario: str | None = None) -> dict[str, Any]:
             if mtype == "LOCAL_POSITION_NED":
                 recorded_pos.setdefault(msg.time_boot_ms, []).append((msg.x, msg.y, msg.z))
             elif mtype == "STATUSTEXT" and msg.text.startswith(SCENARIO_TAG):
-                found_scenario = found_scenario or msg.text[len(SCENARIO_TAG):]
+                tag = msg.text[len(SCENARIO_TAG):].split(" seed=")
+                found_scenario = found_scenario or tag[0]
+                if len(tag) > 1 and found_seed is None:
+                    found_seed = int(tag[1])
         else:
             incoming.append((t_us - base_us, frame))
     name = scenario or found_scenario or "hover"
-    sim = build_scenario(name)
-    loop = SimLoop(sim)
+    if name in SCENARIOS:
+        sim = build_scenario(name)
+        loop = SimLoop(sim)
+    else:
+        if resolver is None:
+            raise ValueError(f"tlog scenario {name!r} is not built in; pass a resolver")
+        spec = resolver(name)
+        world = spec.build_world()
+        seed = found_seed if found_seed is not None else 0
+        spec = episode_variant_from_env_table(spec, world, np.random.default_rng(seed))
+        ss = ScenarioSim(spec, seed=seed, world=world)
+        sim = ss.sim
+        loop = SimLoop(sim, stepper=ss)
     ep = loop.endpoint(sysid)
     link = MemoryLink()
     ep.add_link(link.vehicle, "quiet")
