@@ -16,7 +16,13 @@ import torch
 from agents.checkpoint import load_checkpoint
 from agents.dqn import DQNConfig, EpsilonSchedule
 from agents.replay import ReplayConfig
-from agents.testing import GridChaseEnv, expert_action, make_grid_chase, torch_threads
+from agents.testing import (
+    GridChaseConfig,
+    GridChaseEnv,
+    expert_action,
+    make_grid_chase,
+    torch_threads,
+)
 from agents.train import TrainConfig, evaluate, load_agent, main_evaluate, main_train, train
 
 
@@ -195,6 +201,12 @@ def _spaces() -> tuple[gym.Space, gym.Space]:
 
 
 def test_ddqn_dueling_per_learns_the_grid_chase(tmp_path: Path) -> None:
+    # 4x4 grid: with these settings seeds 0-3 all reached 100 % greedy success at the optimal
+    # mean steps (+0.06 at most) in 3,000 steps, ~30 s each on the dev machine; on the 5x5 grid
+    # 3,000 steps gave 74-98 %, too close to the bound to be a stable test.
+    def make() -> GridChaseEnv:
+        return GridChaseEnv(GridChaseConfig(size=4))
+
     cfg = TrainConfig(
         scenario="grid", total_steps=3000, seed=0, eval_interval=1000, eval_episodes=50,
         checkpoint_interval=1000, progress=False,
@@ -202,9 +214,9 @@ def test_ddqn_dueling_per_learns_the_grid_chase(tmp_path: Path) -> None:
         replay=ReplayConfig(capacity=10_000, beta_steps=3000),
         epsilon=EpsilonSchedule(anneal_steps=1500, warmup_steps=200, end=0.05),
     )
-    result = train(GridChaseEnv, cfg, tmp_path / "learn")
-    expert = evaluate(expert_action, GridChaseEnv(), 100, seed=2_000)
-    learned = evaluate(result.agent, GridChaseEnv(), 100, seed=2_000)
-    print("learned", learned, "expert", expert)
+    result = train(make, cfg, tmp_path / "learn")
+    expert = evaluate(expert_action, make(), 100, seed=2_000)
+    learned = evaluate(result.agent, make(), 100, seed=2_000)
+    assert expert["success_rate"] == 1.0
     assert learned["success_rate"] >= 0.95
-    assert learned["mean_steps"] <= expert["mean_steps"] + 0.5
+    assert learned["mean_steps"] <= expert["mean_steps"] + 0.3
