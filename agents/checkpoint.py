@@ -3,8 +3,9 @@
 A run folder ``runs/NAME/`` holds ``config.json``, ``metrics.csv``, ``rewards.csv``,
 ``evaluations.csv`` and ``checkpoints/`` with ``last.pt`` (+ ``replay.npz``, for resuming) and
 ``best.pt`` (best periodic greedy evaluation). A checkpoint is a torch file of plain types:
-``agent`` (DQNAgent.state_dict), ``network`` (NetworkConfig as a dict), ``image_shape``,
-``n_scalars``, ``n_actions``, ``config`` (the TrainConfig as a dict) and the loop state.
+``agent`` (DQNAgent.state_dict), ``image_shape``, ``n_scalars``, ``n_actions``, ``config`` (the
+effective TrainConfig as a dict), ``requested`` (the config as given, for resume checks) and
+``loop`` (counters, rng state, evaluations).
 """
 
 from __future__ import annotations

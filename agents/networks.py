@@ -96,9 +96,9 @@ class JNN(nn.Module):
         self.conv1 = nn.Conv2d(channels, cfg.conv1_filters, kernel_size=4, stride=4)
         self.conv2 = nn.Conv2d(c2_in, cfg.conv2_filters, kernel_size=3, stride=2)
         self.n_features = cfg.conv2_filters * h2 * w2
-        widths = (self.n_features + self.n_scalars, *cfg.hidden)
         if len(cfg.hidden) != 3:
             raise ValueError("the JNN has exactly three dense layers (dense1..dense3)")
+        widths = (self.n_features + self.n_scalars, *cfg.hidden)
         self.dense1 = nn.Linear(widths[0], widths[1])
         self.dense2 = nn.Linear(widths[1], widths[2])
         self.dense3 = nn.Linear(widths[2], widths[3])

@@ -101,6 +101,13 @@ class Transitions:
     def __len__(self) -> int:
         return int(self.action.shape[0])
 
+    @classmethod
+    def concat(cls, parts: list[Transitions]) -> Transitions:
+        """The rows of ``parts`` one after the other."""
+        return cls(
+            **{f.name: np.concatenate([getattr(p, f.name) for p in parts]) for f in fields(cls)}
+        )
+
     def take(self, rows: np.ndarray) -> Transitions:
         """The rows ``rows`` (an index or boolean array), copied."""
         return Transitions(**{f.name: getattr(self, f.name)[rows] for f in fields(self)})
@@ -282,13 +289,7 @@ class ReplayBuffer:
 
     def ordered_rows(self) -> np.ndarray:
         """Stored rows in insertion order (demonstrations, then agent rows oldest first)."""
-        demo = np.arange(self.n_demo)
-        ring = self.capacity - self.n_demo
-        if self.agent_count < ring:
-            agent = np.arange(self.n_demo, self.n_demo + self.agent_count)
-        else:
-            agent = self.n_demo + (np.arange(ring) + self.pos) % ring
-        return np.concatenate([demo, agent])
+        return insertion_order(self.capacity, self.n_demo, self.agent_count, self.pos)
 
     def transitions(self) -> Transitions:
         """A copy of every stored transition in insertion order."""
@@ -423,6 +424,14 @@ class ReplayBuffer:
         self._load_extra_state(arrays, meta)
 
 
+def insertion_order(capacity: int, n_demo: int, agent_count: int, pos: int) -> np.ndarray:
+    """Rows of a memory in insertion order: demonstrations, then the ring oldest first."""
+    ring = capacity - n_demo
+    if agent_count < ring:
+        return np.arange(n_demo + agent_count)
+    return np.concatenate([np.arange(n_demo), n_demo + (np.arange(ring) + pos) % ring])
+
+
 def read_memory_file(path: str | os.PathLike[str]) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     """Arrays and metadata of a memory file written by ``ReplayBuffer.save``."""
     with np.load(path) as npz:
@@ -437,12 +446,9 @@ def memory_transitions(
     """Transitions (insertion order) and episode records of a saved memory, without a buffer."""
     arrays, meta = read_memory_file(path)
     data = Transitions(**{k[5:]: v for k, v in arrays.items() if k.startswith("data_")})
-    n_demo, count, pos = meta["n_demo"], meta["agent_count"], meta["pos"]
-    ring = meta["config"]["capacity"] - n_demo
-    if count < ring:
-        order = np.arange(n_demo + count)
-    else:
-        order = np.concatenate([np.arange(n_demo), n_demo + (np.arange(ring) + pos) % ring])
+    order = insertion_order(
+        meta["config"]["capacity"], meta["n_demo"], meta["agent_count"], meta["pos"]
+    )
     episodes = {int(k): EpisodeRecord(**v) for k, v in meta["episodes"].items()}
     return data.take(order), episodes
 
@@ -462,7 +468,7 @@ class PrioritizedReplayBuffer(ReplayBuffer):
         self.max_priority = 1.0
 
     def _on_add(self, rows: np.ndarray) -> None:
-        """New rows get the maximum priority seen so far (demonstrations plus their bonus)."""
+        """New rows get the max priority seen so far (|delta| + eps; demonstrations + bonus)."""
         raw = np.full(rows.shape, self.max_priority)
         raw = np.where(rows < self.n_demo, raw + self.config.demo_priority_bonus, raw)
         self.tree.update(rows, raw**self.config.alpha)
@@ -494,9 +500,9 @@ class PrioritizedReplayBuffer(ReplayBuffer):
     def update_priorities(self, indices: np.ndarray, td_errors: np.ndarray) -> None:
         """Priorities from new |TD errors|: (|delta| + eps [+ eps_demo])^alpha."""
         raw = np.abs(np.asarray(td_errors, dtype=np.float64)) + self.config.priority_eps
+        self.max_priority = max(self.max_priority, float(raw.max()))
         demo = np.asarray(indices) < self.n_demo
         raw = np.where(demo, raw + self.config.demo_priority_bonus, raw)
-        self.max_priority = max(self.max_priority, float(raw.max()))
         self.tree.update(indices, raw**self.config.alpha)
 
     def _extra_state(self) -> dict[str, np.ndarray]:

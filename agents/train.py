@@ -86,7 +86,7 @@ class TrainConfig:
     checkpoint_interval: int = 5000
     """Environment steps between last-checkpoint + replay saves (at the next episode end)."""
     save_replay: bool = True
-    """Save the replay memory with the last checkpoint (needed to resume and for transfer)."""
+    """Save the replay memory with the last checkpoint (needed for exact resume and transfer)."""
     success_outcomes: tuple[str, ...] = SUCCESS_OUTCOMES
     """Outcomes that count as success."""
     progress: bool = True
@@ -349,16 +349,9 @@ def train(
         )
         demos = None
     else:
-        demos_parts = [d for d in (demonstrations, _transfer_demonstrations(config)) if d]
-        demos = None
-        if demos_parts:
-            demos = Transitions(
-                **{
-                    k: np.concatenate([getattr(d, k) for d in demos_parts])
-                    for k in demos_parts[0].arrays()
-                }
-            )
-        if demos is not None and len(demos):
+        parts = [d for d in (demonstrations, _transfer_demonstrations(config)) if d]
+        demos = Transitions.concat(parts) if parts else None
+        if demos is not None:
             config = dataclasses.replace(
                 config,
                 dqn=dataclasses.replace(config.dqn, dqfd=True),
@@ -419,7 +412,7 @@ def train(
         t = config.transfer
         if t.from_run is not None and t.weights:
             load_weights(agent, t.from_run, t.freeze)
-        if demos is not None and len(demos):
+        if demos is not None:
             memory.add_demonstrations(demos)
             pretrain(agent, memory, config.pretrain_steps, rng)
 
@@ -447,7 +440,6 @@ def train(
         return {
             "format": 1,
             "agent": agent.state_dict(),
-            "network": config_to_dict(config.network),
             "image_shape": list(image_shape),
             "n_scalars": n_scalars,
             "n_actions": agent.n_actions,
@@ -566,7 +558,7 @@ def load_agent(
             f"{checkpoint}: trained on image {payload['image_shape']} + {payload['n_scalars']} "
             f"scalars, env gives {list(image_shape)} + {n_scalars}"
         )
-    network = config_from_dict(NetworkConfig, payload["network"])
+    network = config_from_dict(NetworkConfig, payload["config"]["network"])
     dqn = config_from_dict(DQNConfig, payload["config"]["dqn"])
     agent = DQNAgent(observation_space, action_space, network, dqn)
     agent.load_state_dict(payload["agent"])

@@ -20,6 +20,7 @@ import numpy as np
 
 from agents.checkpoint import load_checkpoint, replay_file, resolve_checkpoint
 from agents.dqn import DQNAgent, hard_update
+from agents.networks import observation_shapes
 from agents.replay import EpisodeRecord, Transitions, memory_transitions
 
 
@@ -113,17 +114,12 @@ def record_episodes(
             obs = nxt
         outcome = info.get("outcome")
         records[eid] = EpisodeRecord(None if outcome is None else str(outcome), total, steps)
-    names = [f.name for f in dataclasses.fields(Transitions)]
-    columns = {name: np.asarray([r[k] for r in rows]) for k, name in enumerate(names)}
+    image_shape, n_scalars = observation_shapes(env.observation_space)
     image_dtype = env.observation_space["image"].dtype  # type: ignore[index]
-    columns["image"] = columns["image"].astype(image_dtype)
-    columns["next_image"] = columns["next_image"].astype(image_dtype)
-    columns["scalars"] = columns["scalars"].astype(np.float32)
-    columns["next_scalars"] = columns["next_scalars"].astype(np.float32)
-    columns["reward"] = columns["reward"].astype(np.float32)
-    columns["action"] = columns["action"].astype(np.int64)
-    columns["episode_id"] = columns["episode_id"].astype(np.int64)
-    return Transitions(**columns), records
+    table = Transitions.allocate(len(rows), image_shape, n_scalars, image_dtype)
+    for f, column in zip(dataclasses.fields(Transitions), zip(*rows, strict=True), strict=True):
+        getattr(table, f.name)[:] = column
+    return table, records
 
 
 def load_weights(
