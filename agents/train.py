@@ -352,12 +352,8 @@ def train(
         parts = [d for d in (demonstrations, _transfer_demonstrations(config)) if d]
         demos = Transitions.concat(parts) if parts else None
         if demos is not None:
-            config = dataclasses.replace(
-                config,
-                dqn=dataclasses.replace(config.dqn, dqfd=True),
-                replay=dataclasses.replace(config.replay, n_step=max(config.dqfd_n_step, 1)),
-            )
-        elif config.dqn.dqfd:
+            config = dataclasses.replace(config, dqn=dataclasses.replace(config.dqn, dqfd=True))
+        if config.dqn.dqfd:
             config = dataclasses.replace(
                 config, replay=dataclasses.replace(config.replay, n_step=config.dqfd_n_step)
             )
