@@ -227,14 +227,33 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     policy = None
     name = "direct"
     if args.agent != "direct":
-        from agents.train import load_policy  # the DQN agent (trained by this code)
+        from scenarios.training import load_policy  # the DQN agent (trained by this code)
 
-        policy = load_policy(args.agent)
+        policy = load_policy(args.agent, args.scenario)
         name = args.agent
     result = demo(args.scenario, args.episodes, args.out, args.speed, policy, name,
                   args.max_time)
     emit_json({k: v for k, v in result.items() if k != "results"}, print_it=args.json)
     return 0
+
+
+def _cmd_train(argv: list[str]) -> int:
+    from agents.train import TrainConfig, main_train, with_overrides
+    from scenarios.training import make_env, thesis_overrides
+
+    scenario = next((a for a in argv if not a.startswith("-")), None)
+    base = TrainConfig()
+    if scenario is not None:
+        base = with_overrides(base, thesis_overrides(scenario))
+    return main_train(argv, make_env, base)
+
+
+def _cmd_evaluate(argv: list[str]) -> int:
+    from agents.train import main_evaluate
+    from scenarios.training import make_env, resolve_source
+
+    argv = [resolve_source(a) if a.startswith("pretrained:") else a for a in argv]
+    return main_evaluate(argv, make_env)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -313,6 +332,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print one JSON object as last line")
     p.set_defaults(func=_cmd_bench)
 
+    sub.add_parser("train", help="train a DQN-family agent: train SCENARIO --out runs/NAME "
+                   "[--steps N] [--from RUN] (see train --help)", add_help=False)
+    sub.add_parser("evaluate", help="greedy evaluation: evaluate (RUN|CHECKPOINT|pretrained:"
+                   "NAME) --episodes N [--scenario S] --json", add_help=False)
+
     p = sub.add_parser("demo", help="bridge + agent over UDP: fly episodes, print the outcome")
     p.add_argument("--scenario", default="thesis/ch6-model1")
     p.add_argument("--episodes", type=int, default=10)
@@ -331,6 +355,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    # train / evaluate parse their own (generated) options: every TrainConfig field.
+    if argv and argv[0] == "train":
+        return _cmd_train(argv[1:])
+    if argv and argv[0] == "evaluate":
+        return _cmd_evaluate(argv[1:])
     parser = build_parser()
     args = parser.parse_args(argv)
     return int(args.func(args))

@@ -90,7 +90,7 @@ def demo(scenario: str, episodes: int, out_dir: Path, speed: float,
         err = f"  agent error: {r['agent_error']}" if r["agent_error"] else ""
         print(f"  episode {k + 1:2d}: {r['outcome']}{extra} at {t}{err}", flush=True)
     times = [r["time_s"] for r in results if r["outcome"] == "caught"]
-    summary = {
+    summary: dict[str, Any] = {
         "scenario": scenario, "agent": agent_name, "episodes": episodes,
         "success_rate": len(times) / episodes,
         "time_to_catch_s": {"best": min(times) if times else None,

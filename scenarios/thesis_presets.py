@@ -89,8 +89,8 @@ def presets() -> list[dict[str, Any]]:
         elif third == "moving":
             drones.append({"role": "random", "start": [60.0, 0.0, alt],
                            "behaviour": "random_walk", "region": [[55.0, 65.0], [-4.0, 4.0]]})
-        train: dict[str, Any] = {"algorithm": "ddqn", "steps": steps, "annealing_steps": anneal,
-                                 "dueling": False}
+        train: dict[str, Any] = {"algorithm": "ddqn", "replay": "uniform", "steps": steps,
+                                 "annealing_steps": anneal, "dueling": False}
         if source:
             train.update({"transfer_from": f"thesis/{source}", "freeze": ["head"]})
         p: dict[str, Any] = {

@@ -1,0 +1,32 @@
+"""Presets to training configs, env factory, pretrained names (scenarios.training)."""
+
+import pytest
+
+from agents.train import TrainConfig, with_overrides
+from scenarios.training import make_env, resolve_source, thesis_overrides
+
+
+def test_thesis_training_cases_map_onto_the_config():
+    o = thesis_overrides("thesis/ch6-model1")
+    assert o == {"total_steps": 48540, "replay.beta_steps": 48540,
+                 "epsilon.anneal_steps": 15000, "epsilon.warmup_steps": 180,
+                 "network.dueling": True, "replay.prioritized": True, "dqn.double": True}
+    cfg = with_overrides(TrainConfig(), o)
+    assert cfg.total_steps == 48540 and cfg.epsilon.anneal_steps == 15000
+    assert cfg.dqn.lr == 0.00025 and cfg.dqn.target_update == 0.001  # Table C-1
+    o6 = thesis_overrides("thesis/ch6-model6")
+    assert o6["network.dueling"] is False
+    o22 = thesis_overrides("thesis/ch5-case2.2")
+    assert o22["total_steps"] == 50000 and o22["epsilon.anneal_steps"] == 10000
+    assert o22["transfer.freeze"] == ("head",) and o22["replay.prioritized"] is False
+
+
+def test_make_env_and_bad_names():
+    env = make_env("thesis/ch5-baseline")
+    assert env.action_space.n == 3
+    env.close()
+    with pytest.raises(ValueError, match="not an environment preset"):
+        make_env("hover")
+    with pytest.raises(FileNotFoundError, match="no pretrained checkpoint"):
+        resolve_source("pretrained:no-such-model")
+    assert resolve_source("runs/x") == "runs/x"
