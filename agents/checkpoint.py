@@ -1,8 +1,10 @@
 """Run folders and checkpoint files: atomic writes (temp file + rename) and lookup.
 
 A run folder ``runs/NAME/`` holds ``config.json``, ``metrics.csv``, ``rewards.csv``,
-``evaluations.csv`` and ``checkpoints/`` with ``last.pt`` (+ ``replay.npz``, for resuming) and
-``best.pt`` (best periodic greedy evaluation). A checkpoint is a torch file of plain types:
+``evaluations.csv`` and ``checkpoints/`` with ``last.pt``, the replay memory saved with it
+(``replay-STEP.npz``, named in ``last.pt``; written before ``last.pt`` and the older one removed
+after, so a kill at any point leaves a ``last.pt`` whose replay file exists) and ``best.pt``
+(best periodic greedy evaluation). A checkpoint is a torch file of plain types:
 ``agent`` (DQNAgent.state_dict), ``image_shape``, ``n_scalars``, ``n_actions``, ``config`` (the
 effective TrainConfig as a dict), ``requested`` (the config as given, for resume checks) and
 ``loop`` (counters, rng state, evaluations).
@@ -20,7 +22,12 @@ import torch
 CHECKPOINT_DIR = "checkpoints"
 LAST = "last.pt"
 BEST = "best.pt"
-REPLAY = "replay.npz"
+REPLAY_GLOB = "replay-*.npz"
+
+
+def replay_name(step: int) -> str:
+    """File name of the replay memory saved with the last checkpoint at ``step``."""
+    return f"replay-{step:09d}.npz"
 
 
 def atomic_write_bytes(path: Path, data: bytes) -> None:
@@ -74,9 +81,18 @@ def resolve_checkpoint(source: str | os.PathLike[str], which: str = "best") -> P
 
 
 def replay_file(run: str | os.PathLike[str]) -> Path:
-    """The saved replay memory of a run folder."""
+    """The replay memory saved with a run folder's last checkpoint (or an .npz path itself)."""
     p = Path(run)
-    path = p if p.suffix == ".npz" else p / CHECKPOINT_DIR / REPLAY
+    if p.suffix == ".npz":
+        path = p
+    else:
+        last = p / CHECKPOINT_DIR / LAST
+        if not last.is_file():
+            raise FileNotFoundError(f"{run}: no last checkpoint at {last}")
+        name = load_checkpoint(last)["loop"].get("replay")
+        if name is None:
+            raise FileNotFoundError(f"{run}: the last checkpoint was saved without its replay")
+        path = p / CHECKPOINT_DIR / name
     if not path.is_file():
         raise FileNotFoundError(f"{run}: no saved replay memory at {path}")
     return path

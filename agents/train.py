@@ -7,8 +7,8 @@ The env is built by a factory (``make_env(scenario) -> gymnasium.Env``) so the C
 Run folder (see ``agents.checkpoint``): ``config.json``; ``metrics.csv`` one row per episode
 (episode, step, return, steps, outcome, crash_category, epsilon, wall_time_s);
 ``rewards.csv`` one row per env step (step, episode, reward); ``evaluations.csv`` one row per
-greedy evaluation; ``checkpoints/last.pt`` + ``replay.npz`` (written at episode ends, so a killed
-run resumes exactly: same seed, same result) and ``checkpoints/best.pt``.
+greedy evaluation; ``checkpoints/last.pt`` + ``replay-STEP.npz`` (written at episode ends, so a
+killed run resumes exactly: same seed, same result) and ``checkpoints/best.pt``.
 
 Episode ``i`` of training resets the env with seed ``seed * 1_000_003 + i``; evaluation episode
 ``j`` with ``eval_seed + j``. Exploration and replay sampling draw from one numpy Generator
@@ -42,10 +42,11 @@ from agents.checkpoint import (
     BEST,
     CHECKPOINT_DIR,
     LAST,
-    REPLAY,
+    REPLAY_GLOB,
     atomic_write_json,
     atomic_write_text,
     load_checkpoint,
+    replay_name,
     resolve_checkpoint,
     save_checkpoint,
 )
@@ -335,7 +336,7 @@ def train(
     start_wall = time.monotonic()
     out = Path(out_dir)
     ckpt_dir = out / CHECKPOINT_DIR
-    last_path, best_path, replay_path = ckpt_dir / LAST, ckpt_dir / BEST, ckpt_dir / REPLAY
+    last_path, best_path = ckpt_dir / LAST, ckpt_dir / BEST
     resume = last_path.is_file()
     requested = config_to_dict(dataclasses.replace(config, total_steps=0, progress=False))
     if resume:
@@ -382,9 +383,9 @@ def train(
     evals_path = out / "evaluations.csv"
     if resume:
         agent.load_state_dict(payload["agent"])
-        if replay_path.is_file():
-            memory.load_state(replay_path)
         loop = payload["loop"]
+        if loop.get("replay") is not None:
+            memory.load_state(ckpt_dir / loop["replay"])
         rng.bit_generator.state = loop["rng"]
         step, episode = int(loop["step"]), int(loop["episode"])
         next_eval, next_ckpt = int(loop["next_eval"]), int(loop["next_ckpt"])
@@ -432,7 +433,7 @@ def train(
             best_score, best_eval = score, result
             save_checkpoint(best_path, checkpoint_payload(finished=False))
 
-    def checkpoint_payload(finished: bool) -> dict[str, Any]:
+    def checkpoint_payload(finished: bool, replay: str | None = None) -> dict[str, Any]:
         return {
             "format": 1,
             "agent": agent.state_dict(),
@@ -453,13 +454,18 @@ def train(
                 "recent": list(recent),
                 "wall_time_s": elapsed(),
                 "finished": finished,
+                "replay": replay,
             },
         }
 
     def save_last(finished: bool) -> None:
-        if config.save_replay:
-            memory.save(replay_path)
-        save_checkpoint(last_path, checkpoint_payload(finished))
+        name = replay_name(step) if config.save_replay else None
+        if name is not None:
+            memory.save(ckpt_dir / name)
+        save_checkpoint(last_path, checkpoint_payload(finished, name))
+        for old in ckpt_dir.glob(REPLAY_GLOB):
+            if old.name != name:
+                old.unlink()
 
     bar = None
     if config.progress:

@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import csv
 import json
+import signal
+import subprocess
+import sys
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -23,7 +26,15 @@ from agents.testing import (
     make_grid_chase,
     torch_threads,
 )
-from agents.train import TrainConfig, evaluate, load_agent, main_evaluate, main_train, train
+from agents.train import (
+    TrainConfig,
+    config_to_dict,
+    evaluate,
+    load_agent,
+    main_evaluate,
+    main_train,
+    train,
+)
 
 
 @pytest.fixture(autouse=True)
@@ -126,41 +137,90 @@ def test_run_folder_contents(tmp_path: Path) -> None:
     # one at the first episode end past step 200 (episodes last <= 20 steps), one at the end
     assert len(evals) == 2 and 200 <= int(evals[0]["step"]) < 220
     assert int(evals[-1]["step"]) == 300
-    for name in ("last.pt", "best.pt", "replay.npz"):
+    for name in ("last.pt", "best.pt", "replay-000000300.npz"):
         assert (out / "checkpoints" / name).is_file()
+    assert len(list((out / "checkpoints").glob("replay-*.npz"))) == 1
     assert not list(out.rglob("*.tmp"))
     payload = load_checkpoint(out / "checkpoints" / "last.pt")
     assert payload["loop"]["finished"] and payload["loop"]["step"] == 300
 
 
-class _Killed(Exception):
-    pass
+KILL_SCRIPT = """
+import json, os, signal, sys
+import agents.train as T
+from agents.testing import GridChaseEnv
+
+config = T.config_from_dict(T.TrainConfig, json.loads(open(sys.argv[1]).read()))
+mode = sys.argv[3]
+saves = []
 
 
-def test_killed_run_resumes_to_the_same_result(tmp_path: Path) -> None:
+def kill_at_step(step, episode):
+    if mode == "step" and step == 290:
+        os.kill(os.getpid(), signal.SIGKILL)
+
+
+real_save = T.save_checkpoint
+
+
+def save(path, payload):
+    # 'save': die after the replay of the second last-checkpoint is written, before last.pt
+    if path.name == "last.pt":
+        saves.append(path)
+        if mode == "save" and len(saves) == 2:
+            os.kill(os.getpid(), signal.SIGKILL)
+    real_save(path, payload)
+
+
+T.save_checkpoint = save
+T.train(GridChaseEnv, config, sys.argv[2], callback=kill_at_step)
+"""
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, list[torch.Tensor]]:
+    out = tmp_path_factory.mktemp("whole") / "run"
+    with torch_threads(1):
+        result = train(GridChaseEnv, small_config(400), out)
+    return out, [p.detach().clone() for p in result.agent.q.parameters()]
+
+
+@pytest.mark.parametrize("mode", ["step", "save"])
+def test_killed_run_resumes_to_the_same_result(
+    tmp_path: Path, mode: str, uninterrupted: tuple[Path, list[torch.Tensor]]
+) -> None:
+    whole_dir, whole_params = uninterrupted
     cfg = small_config(400)
-    whole = train(GridChaseEnv, cfg, tmp_path / "whole")
-
-    def kill(step: int, episode: int) -> None:
-        if step == 290:
-            raise _Killed
-
-    with pytest.raises(_Killed):
-        train(GridChaseEnv, cfg, tmp_path / "killed", callback=kill)
-    saved = load_checkpoint(tmp_path / "killed" / "checkpoints" / "last.pt")["loop"]
-    assert 200 <= saved["step"] < 290 and not saved["finished"]
-    resumed = train(GridChaseEnv, cfg, tmp_path / "killed")
-    assert resumed.steps == whole.steps and resumed.episodes == whole.episodes
-    for a, b in zip(whole.agent.q.parameters(), resumed.agent.q.parameters(), strict=True):
+    cfg_file = tmp_path / "cfg.json"
+    cfg_file.write_text(json.dumps(config_to_dict(cfg)))
+    out = tmp_path / "killed"
+    root = Path(__file__).resolve().parent.parent
+    proc = subprocess.run(
+        [sys.executable, "-c", KILL_SCRIPT, str(cfg_file), str(out), mode],
+        cwd=root, capture_output=True, text=True, timeout=300,
+    )
+    assert proc.returncode == -signal.SIGKILL, proc.stderr
+    saved = load_checkpoint(out / "checkpoints" / "last.pt")["loop"]
+    assert not saved["finished"]
+    if mode == "step":
+        assert 200 <= saved["step"] < 290
+    else:  # killed between writing the second replay file and its last.pt
+        assert 100 <= saved["step"] < 200
+        assert len(list((out / "checkpoints").glob("replay-*.npz"))) == 2
+    resumed = train(GridChaseEnv, cfg, out)
+    assert resumed.steps == 400
+    for a, b in zip(whole_params, resumed.agent.q.parameters(), strict=True):
         assert torch.equal(a, b)
-    for name in ("metrics.csv",):
-        assert _rows(tmp_path / "whole" / name, "wall_time_s") == _rows(
-            tmp_path / "killed" / name, "wall_time_s"
-        )
+    assert _rows(whole_dir / "metrics.csv", "wall_time_s") == _rows(
+        out / "metrics.csv", "wall_time_s"
+    )
     for name in ("rewards.csv", "evaluations.csv"):
-        assert _rows(tmp_path / "whole" / name) == _rows(tmp_path / "killed" / name)
+        assert _rows(whole_dir / name) == _rows(out / name)
+    assert [p.name for p in (out / "checkpoints").glob("replay-*.npz")] == [
+        "replay-000000400.npz"
+    ]
     with pytest.raises(ValueError, match="another config"):
-        train(GridChaseEnv, small_config(400, seed=4), tmp_path / "killed")
+        train(GridChaseEnv, small_config(400, seed=4), out)
 
 
 def test_cli_entry_points(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -66,8 +66,8 @@ def test_replay_filter_drops_crashed_and_timed_out_episodes() -> None:
 
 def test_filtered_replay_from_a_saved_memory(tmp_path: Path) -> None:
     mem = _memory()
-    mem.save(tmp_path / "checkpoints" / "replay.npz")
-    kept = load_filtered_replay(tmp_path)
+    mem.save(tmp_path / "replay.npz")
+    kept = load_filtered_replay(tmp_path / "replay.npz")
     assert kept.episode_id.tolist() == [0, 0, 0, 3, 3]
     with pytest.raises(FileNotFoundError):
         load_filtered_replay(tmp_path / "nowhere")
@@ -112,7 +112,7 @@ def test_training_from_an_earlier_run(tmp_path: Path) -> None:
     assert config["dqn"]["dqfd"] is True and config["replay"]["n_step"] == 10
     expected = len(load_filtered_replay(tmp_path / "base"))
     assert expected > 0
-    replay = np.load(tmp_path / "tl" / "checkpoints" / "replay.npz")
+    replay = np.load(tmp_path / "tl" / "checkpoints" / "replay-000000100.npz")
     meta = json.loads(replay["meta"].tobytes().decode())
     assert meta["n_demo"] == expected
     assert torch.equal(result.agent.q.head.weight, base_head["head.weight"])
