@@ -314,10 +314,17 @@ def _truncate_csv(path: Path, keep: Callable[[list[str]], bool]) -> None:
 
 
 def _transfer_demonstrations(config: TrainConfig) -> Transitions | None:
+    """The filtered experiences of the transfer source; an error if the filter keeps none."""
     t = config.transfer
     if t.from_run is None or not t.replay:
         return None
-    return load_filtered_replay(t.from_run, t.filter)
+    kept = load_filtered_replay(t.from_run, t.filter)
+    if len(kept) == 0:
+        raise ValueError(
+            f"transfer.replay: the filter {t.filter} kept no transition of {t.from_run}; "
+            "loosen transfer.filter or drop transfer.replay"
+        )
+    return kept
 
 
 def train(

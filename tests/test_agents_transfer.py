@@ -119,6 +119,18 @@ def test_training_from_an_earlier_run(tmp_path: Path) -> None:
     assert not torch.equal(result.agent.q.dense1.weight, base_head["dense1.weight"])
 
 
+def test_experience_transfer_that_keeps_nothing_is_an_error(tmp_path: Path) -> None:
+    _short_run(tmp_path / "base", steps=150)
+    drop_all = ReplayFilter(drop_outcomes=("caught", "geofence", "timeout", "crash", "unknown"))
+    cfg = TrainConfig(
+        scenario="grid", total_steps=50, progress=False, replay=ReplayConfig(capacity=1000),
+        transfer=TransferConfig(from_run=str(tmp_path / "base"), replay=True, filter=drop_all),
+    )
+    with pytest.raises(ValueError, match="kept no transition"):
+        train(GridChaseEnv, cfg, tmp_path / "tl")
+    assert not (tmp_path / "tl").exists()
+
+
 def test_recorded_pilot_episodes_become_demonstrations() -> None:
     table, records = record_episodes(GridChaseEnv(), expert_action, 5, seed=40)
     assert len(records) == 5 and all(r.outcome == "caught" for r in records.values())
