@@ -330,13 +330,19 @@ class DQNAgent:
         }
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
-        """Restore what ``state_dict`` returned."""
-        self.q.load_state_dict(state["q"])
-        self.target.load_state_dict(state["target"])
+        """Restore what ``state_dict`` returned, or a policy export (``target`` and
+        ``optimizer`` None, weights possibly half precision): then the target network is a
+        copy of the online one and the optimizer starts fresh."""
+        q = {k: v.float() if v.is_floating_point() else v for k, v in state["q"].items()}
+        for k, w in (state.get("q_int8") or {}).items():  # int8 export: one scale per row
+            q[k] = w.float() * state["q_scale"][k][:, None]
+        self.q.load_state_dict(q)
+        self.target.load_state_dict(state["target"] if state.get("target") is not None else q)
         frozen = tuple(str(name) for name in state.get("frozen", ()))
         if frozen:
             self.freeze(frozen)
-        self.optimizer.load_state_dict(state["optimizer"])
+        if state.get("optimizer") is not None:
+            self.optimizer.load_state_dict(state["optimizer"])
         self.gradient_steps = int(state["gradient_steps"])
 
 
