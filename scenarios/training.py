@@ -11,6 +11,7 @@ import gymnasium as gym
 import numpy as np
 
 PRETRAINED_DIR = Path(__file__).resolve().parent.parent / "agents" / "pretrained"
+"""Shipped policy exports (``agents/pretrained/NAME.pt``), package data of ``agents``."""
 PRETRAINED_PREFIX = "pretrained:"
 
 
