@@ -8,7 +8,9 @@ MAVLink at the pilot's decision rate. No obstacle avoidance in either (as in the
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Any
 
 from autopilot_emulator.messages import PositionTarget
 
@@ -88,3 +90,39 @@ class ProportionalNavigation:
 
 
 PILOTS = {"direct": DirectPursuit, "pronav": ProportionalNavigation}
+
+
+class DiscretePursuitExpert:
+    """The direct method expressed in an environment's discrete actions: a demonstrator for
+    DQfD. Counter3D: turn towards the target when its bearing is off by more than
+    ``yaw_tolerance_deg``, climb/descend when it is more than ``alt_tolerance_m`` above/below,
+    else forward. Counter2D: turn until the track angle is within tolerance, else forward.
+    It reads the bearing from the env's telemetry-based learner state (a compass)."""
+
+    def __init__(self, env: object, yaw_tolerance_deg: float = 15.0,
+                 alt_tolerance_m: float = 0.3) -> None:
+        self.env = getattr(env, "unwrapped", env)
+        self.yaw_tol = math.radians(yaw_tolerance_deg)
+        self.alt_tol = alt_tolerance_m
+
+    def __call__(self, obs: Mapping[str, Any]) -> int:
+        env = self.env
+        kind = env.config.kind  # type: ignore[attr-defined]
+        state = env.state  # type: ignore[attr-defined]
+        target = env.target_position()  # type: ignore[attr-defined]
+        dn, de, dd = (target[i] - state.pos[i] for i in range(3))
+        psi = math.atan2(de, dn) - state.yaw
+        psi = (psi + math.pi) % (2 * math.pi) - math.pi
+        if kind == "counter3d":
+            if abs(psi) > self.yaw_tol and math.hypot(dn, de) > 1.0:
+                return 1 if psi < 0 else 2
+            if dd < -self.alt_tol:
+                return 4  # target above: up
+            if dd > self.alt_tol:
+                return 3
+            return 0
+        if kind == "counter2d":
+            if abs(psi) > self.yaw_tol:
+                return 1 if psi < 0 else 2
+            return 0
+        raise ValueError(f"no discrete expert for env kind {kind!r}")

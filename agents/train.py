@@ -591,7 +591,8 @@ def build_train_parser() -> argparse.ArgumentParser:
 
 
 def main_train(
-    argv: Sequence[str] | None, make_env: EnvFactory, base: TrainConfig | None = None
+    argv: Sequence[str] | None, make_env: EnvFactory, base: TrainConfig | None = None,
+    demonstrations: Transitions | None = None,
 ) -> int:
     """``counterdrone train``: parse ``argv``, train in ``make_env(scenario)``; exit status."""
     args = vars(build_train_parser().parse_args(argv))
@@ -603,7 +604,7 @@ def main_train(
         config = config_from_dict(TrainConfig, json.loads(cfg_file.read_text()))
     scenario = args.pop("scenario")
     config = with_overrides(config, {**args, "scenario": scenario})
-    result = train(lambda: make_env(scenario), config, out)
+    result = train(lambda: make_env(scenario), config, out, demonstrations=demonstrations)
     summary = {
         "run": str(result.out_dir),
         "steps": result.steps,

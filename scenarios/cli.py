@@ -239,13 +239,25 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
 def _cmd_train(argv: list[str]) -> int:
     from agents.train import TrainConfig, main_train, with_overrides
-    from scenarios.training import make_env, thesis_overrides
+    from scenarios.training import expert_demonstrations, make_env, thesis_overrides
 
+    demos = 0
+    if "--demos" in argv:  # DQfD from the discrete pursuit expert: --demos EPISODES
+        i = argv.index("--demos")
+        try:
+            demos = int(argv[i + 1])
+        except (IndexError, ValueError):
+            print("train: --demos needs a number of expert episodes", file=sys.stderr)
+            return 2
+        del argv[i:i + 2]
     scenario = next((a for a in argv if not a.startswith("-")), None)
     base = TrainConfig()
     if scenario is not None:
         base = with_overrides(base, thesis_overrides(scenario))
-    return main_train(argv, make_env, base)
+    demonstrations = None
+    if demos and scenario is not None:
+        demonstrations = expert_demonstrations(scenario, demos)
+    return main_train(argv, make_env, base, demonstrations)
 
 
 def _cmd_evaluate(argv: list[str]) -> int:

@@ -78,3 +78,17 @@ def load_policy(source: str, scenario: str = "thesis/ch6-model1") -> Any:
         return int(agent.act(obs, 0.0))
 
     return policy
+
+
+def expert_demonstrations(scenario: str, episodes: int, seed: int = 5_000_000) -> Any:
+    """Transitions of the discrete pursuit expert in the scenario's env (DQfD), keeping only
+    its successful episodes."""
+    from agents.pilots import DiscretePursuitExpert
+    from agents.transfer import ReplayFilter, filter_transitions, record_episodes
+
+    env = make_env(scenario)
+    try:
+        table, records = record_episodes(env, DiscretePursuitExpert(env), episodes, seed)
+    finally:
+        env.close()
+    return filter_transitions(table, records, ReplayFilter())

@@ -1,5 +1,6 @@
 """Presets to training configs, env factory, pretrained names (scenarios.training)."""
 
+import numpy as np
 import pytest
 
 from agents.train import TrainConfig, with_overrides
@@ -30,3 +31,32 @@ def test_make_env_and_bad_names():
     with pytest.raises(FileNotFoundError, match="no pretrained checkpoint"):
         resolve_source("pretrained:no-such-model")
     assert resolve_source("runs/x") == "runs/x"
+
+
+def test_discrete_pursuit_expert_and_its_demonstrations():
+    from agents.pilots import DiscretePursuitExpert
+    from agents.train import evaluate
+    from scenarios.training import expert_demonstrations
+
+    env = make_env("thesis/ch6-model1")
+    res = evaluate(DiscretePursuitExpert(env), env, 5, 0)
+    env.close()
+    assert res["success_rate"] == 1.0
+    assert 6.0 <= res["mean_steps"] <= 12.0  # climbs the 1 m, then flies at it (thesis: 8.98)
+    demos = expert_demonstrations("thesis/ch6-model1", 3)
+    assert len(demos) >= 3 * 6
+    assert set(np.unique(demos.action).tolist()) <= {0, 1, 2, 3, 4}
+    assert 4 in demos.action  # it climbs
+
+
+def test_train_with_expert_demonstrations_cli(tmp_path):
+    from scenarios.cli import main
+
+    out = tmp_path / "run"
+    assert main(["train", "thesis/ch6-model2", "--out", str(out), "--steps", "30",
+                 "--demos", "2", "--pretrain_steps", "5", "--eval_interval", "0",
+                 "--eval_episodes", "1", "--no-progress", "--no-save_replay"]) == 0
+    import json
+
+    cfg = json.loads((out / "config.json").read_text())
+    assert cfg["dqn"]["dqfd"] is True  # demonstrations switch DQfD on
