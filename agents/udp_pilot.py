@@ -21,15 +21,12 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from autopilot_emulator.messages import MAIN_OFFBOARD, NavState, PositionTarget
 from sim_bridge.camera import PinholeCamera
-from sim_bridge.envs.core import EnvConfig
+from sim_bridge.envs.core import SETPOINT_PERIOD_S, EnvConfig
 from sim_bridge.envs.observations import projected_box
 from sim_bridge.envs.thesis import counter3d_observation, counter3d_setpoint
 from sim_bridge.frames import quat_from_euler
 from sim_bridge.world import Geofence
 from sim_bridge.world_channel import WorldFrame, WorldReceiver
-
-SETPOINT_PERIOD_S = 0.1
-"""Setpoint stream period in simulated time (PX4 needs > 2 Hz)."""
 
 
 @dataclass
@@ -163,6 +160,17 @@ class UdpAgentClient:
         return st.episode or "timeout"
 
 
+def _frame_and_target(client: UdpAgentClient
+                      ) -> tuple[WorldFrame, tuple[float, float, float]]:
+    frame = client.frame
+    if frame is None:
+        raise RuntimeError("no world frame received yet")
+    target = frame.target()
+    if target is None:
+        raise RuntimeError("the world channel reports no target drone")
+    return frame, target
+
+
 def counter3d_decider(client: UdpAgentClient, policy: Callable[[dict[str, np.ndarray]], int],
                       cfg: EnvConfig, geofence: Geofence, camera: PinholeCamera
                       ) -> Callable[[], PositionTarget]:
@@ -171,11 +179,7 @@ def counter3d_decider(client: UdpAgentClient, policy: Callable[[dict[str, np.nda
 
     def decide() -> PositionTarget:
         st = client.state
-        frame = client.frame
-        assert frame is not None
-        target = frame.target()
-        if target is None:
-            raise RuntimeError("the world channel reports no target drone")
+        frame, target = _frame_and_target(client)
         box = None
         if cfg.detection:
             box = projected_box(camera, target, st.pos,
@@ -194,11 +198,7 @@ def scripted_decider(client: UdpAgentClient, pilot: Any, period_s: float
                      ) -> Callable[[], PositionTarget]:
     def decide() -> PositionTarget:
         st = client.state
-        frame = client.frame
-        assert frame is not None
-        target = frame.target()
-        if target is None:
-            raise RuntimeError("the world channel reports no target drone")
+        _, target = _frame_and_target(client)
         return pilot(st.pos, st.vel, st.yaw, target, period_s)  # type: ignore[no-any-return]
 
     return decide
