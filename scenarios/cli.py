@@ -250,13 +250,31 @@ def _cmd_train(argv: list[str]) -> int:
             print("train: --demos needs a number of expert episodes", file=sys.stderr)
             return 2
         del argv[i:i + 2]
+    tlogs = []
+    while "--demo-tlog" in argv:  # DQfD from recorded sessions (a person at a GCS, agents)
+        i = argv.index("--demo-tlog")
+        if i + 1 >= len(argv):
+            print("train: --demo-tlog needs a .tlog path", file=sys.stderr)
+            return 2
+        tlogs.append(argv[i + 1])
+        del argv[i:i + 2]
     scenario = next((a for a in argv if not a.startswith("-")), None)
     base = TrainConfig()
     if scenario is not None:
         base = with_overrides(base, thesis_overrides(scenario))
-    demonstrations = None
+    parts = []
     if demos and scenario is not None:
-        demonstrations = expert_demonstrations(scenario, demos)
+        parts.append(expert_demonstrations(scenario, demos))
+    if tlogs:
+        from scenarios.tlog_demos import tlog_demonstrations
+
+        parts.extend(tlog_demonstrations(p, episode_id=-3_000_000 - k)
+                     for k, p in enumerate(tlogs))
+    demonstrations = None
+    if parts:
+        from agents.replay import Transitions
+
+        demonstrations = Transitions.concat(parts)
     return main_train(argv, make_env, base, demonstrations)
 
 
@@ -345,7 +363,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_bench)
 
     sub.add_parser("train", help="train a DQN-family agent: train SCENARIO --out runs/NAME "
-                   "[--steps N] [--from RUN] (see train --help)", add_help=False)
+                   "[--steps N] [--from RUN] [--demos N] [--demo-tlog PATH ...] (see train "
+                   "--help)", add_help=False)
     sub.add_parser("evaluate", help="greedy evaluation: evaluate (RUN|CHECKPOINT|pretrained:"
                    "NAME) --episodes N [--scenario S] --json", add_help=False)
 

@@ -1,0 +1,183 @@
+"""Demonstrations from recorded flights: a bridge session's .tlog (a human at a ground station
+or any MAVLink client) turned into transitions of the scenario's Counter3D environment.
+
+The session is re-simulated exactly (the replay of ``counterdrone replay``: the recorded
+incoming frames fed at their recorded simulated times, deviation 0). At every agent period
+after the pilot took control (OFFBOARD or a manual mode), the observation is built as the
+environment builds it, the pilot's commands during the period are classified into the
+environment's discrete actions (a period without a new command keeps the one in effect, as
+the autopilot does), and the reward is the environment's; the episode ends at the learner's
+first event, inside its period as in the environment. Periods before any classifiable
+command give no transition.
+
+Classification: SET_POSITION_TARGET_LOCAL_NED forward velocity -> forward; zero horizontal
+velocity with a yaw setpoint left/right of the heading -> yaw left/right; a vertical
+velocity -> down/up. MANUAL_CONTROL (the dominant stick over the period): yaw stick
+(|r| > 300) -> yaw, throttle away from centre (|z - 500| > 150) -> up/down, pitch stick
+forward (x > 300) -> forward.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink
+
+from agents.replay import Transitions
+from autopilot_emulator.mavlink_endpoint import COMPID, MemoryLink
+from autopilot_emulator.messages import FRAME_BODY_NED, IGNORE_YAW, NavState
+from autopilot_emulator.tlog import read_records
+from scenarios.presets import resolve
+from sim_bridge.bridge import SCENARIO_TAG, SimLoop
+from sim_bridge.camera import depth_to_nearness
+from sim_bridge.envs.core import EnvConfig
+from sim_bridge.envs.observations import projected_box
+from sim_bridge.envs.rewards import reward_ch6
+from sim_bridge.envs.thesis import counter3d_observation
+from sim_bridge.frames import quat_from_euler, wrap_pi
+from sim_bridge.scenario import episode_variant_from_env_table
+from sim_bridge.scenario_sim import ScenarioSim
+
+
+def classify_setpoint(msg: Any, yaw: float) -> int | None:
+    """The Counter3D action a SET_POSITION_TARGET_LOCAL_NED commands, or None."""
+    if msg.coordinate_frame == FRAME_BODY_NED and msg.vx > 0.5:
+        return 0
+    if abs(msg.vz) > 0.05 and math.hypot(msg.vx, msg.vy) < 0.1:
+        return 3 if msg.vz > 0 else 4
+    if not msg.type_mask & IGNORE_YAW and math.hypot(msg.vx, msg.vy) < 0.1:
+        d = wrap_pi(msg.yaw - yaw)
+        if abs(d) > math.radians(5.0):
+            return 1 if d < 0 else 2
+    if math.hypot(msg.vx, msg.vy) > 0.5:
+        return 0
+    return None
+
+
+def classify_sticks(x: float, z: float, r: float) -> int | None:
+    """The Counter3D action of mean MANUAL_CONTROL sticks over a period, or None."""
+    if abs(r) > 300:
+        return 1 if r < 0 else 2
+    if abs(z - 500) > 150:
+        return 4 if z > 500 else 3
+    if x > 300:
+        return 0
+    return None
+
+
+def tlog_demonstrations(path: str | Path, episode_id: int = -2_000_000) -> Transitions:
+    """Counter3D transitions of the recorded session at ``path`` (see the module doc)."""
+    records = read_records(path)
+    if not records:
+        raise ValueError(f"{path}: empty tlog")
+    decoder = mavlink.MAVLink(None)
+    decoder.robust_parsing = True
+    base = records[0][0]
+    name, seed, incoming = None, 0, []
+    for t_us, frame in records:
+        msg = decoder.decode(bytearray(frame))
+        if msg.get_srcSystem() == 1 and msg.get_srcComponent() == COMPID:
+            if msg.get_type() == "STATUSTEXT" and msg.text.startswith(SCENARIO_TAG):
+                tag = msg.text[len(SCENARIO_TAG):].split(" seed=")
+                name = name or tag[0]
+                if len(tag) > 1:
+                    seed = int(tag[1])
+        else:
+            incoming.append((t_us - base, frame, msg))
+    if name is None or name == "hover":
+        raise ValueError(f"{path}: not a recording of an environment scenario ({name})")
+    spec = resolve(name)
+    cfg = EnvConfig.from_scenario(spec, {})
+    if cfg.kind != "counter3d":
+        raise ValueError(f"{path}: scenario {name} is a {cfg.kind} scenario; only counter3d "
+                         "sessions convert")
+    world = spec.build_world()
+    spec = episode_variant_from_env_table(spec, world, np.random.default_rng(seed))
+    ss = ScenarioSim(spec, seed=seed, world=world)
+    loop = SimLoop(ss.sim, stepper=ss)
+    link = MemoryLink()
+    loop.endpoint(1).add_link(link.vehicle, "quiet")
+    cmd = ss.learner.autopilot.commander
+    period_steps = int(round(cfg.agent_period_s * ss.sim.physics_hz))
+    rows: list[tuple[Any, ...]] = []
+    idx = 0
+    obs = None
+    window: list[Any] = []
+    yaw0 = 0.0
+    in_effect: int | None = None
+    k = 0
+    dist_prev = 0.0
+    end_us = records[-1][0] - base
+    while ss.sim.time_s * 1e6 <= end_us:
+        now_us = int(round(ss.sim.time_s * 1e6))
+        while idx < len(incoming) and incoming[idx][0] <= now_us:
+            link.client.write(incoming[idx][1])
+            if incoming[idx][2].get_type() in ("SET_POSITION_TARGET_LOCAL_NED",
+                                               "MANUAL_CONTROL"):
+                window.append(incoming[idx][2])
+            idx += 1
+        link.client.inbox.clear()
+        active = cmd.nav_state is NavState.OFFBOARD or cmd.nav_state.is_manual
+        boundary = ss.sim.steps % period_steps == 0
+        events: list[Any] = [e for e in ss.events() if e.sysid == 1] \
+            if obs is not None and ss.sim.steps % 5 == 0 else []
+        if boundary or events:
+            new_obs, dist = _observe(ss, cfg)
+            if obs is not None:
+                action = _classify(window, yaw0)
+                if action is None:
+                    action = in_effect  # no new command: the autopilot flies the last one
+                in_effect = action
+                caught = any(e.kind == "catch" for e in events)
+                if action is not None:
+                    r = reward_ch6(k, dist_prev, dist, caught)
+                    rows.append((obs["image"], obs["scalars"], action, r, new_obs["image"],
+                                 new_obs["scalars"], bool(events), False, episode_id))
+                    k += 1
+                if events:
+                    break  # the episode ended inside this period, as in the environment
+            window = []
+            yaw0 = wrap_pi(ss.learner.airframe.read_euler()[2])
+            obs, dist_prev = (new_obs, dist) if active else (None, dist)
+        loop.step()
+    loop.close()
+    if not rows:
+        raise ValueError(f"{path}: no classifiable command periods")
+    t = Transitions.allocate(len(rows), rows[0][0].shape, len(rows[0][1]))
+    for i, row in enumerate(rows):
+        (t.image[i], t.scalars[i], t.action[i], t.reward[i], t.next_image[i],
+         t.next_scalars[i], t.terminated[i], t.truncated[i], t.episode_id[i]) = row
+    return t
+
+
+def _observe(ss: ScenarioSim, cfg: EnvConfig) -> tuple[dict[str, np.ndarray], float]:
+    af = ss.learner.airframe
+    pos = af.read_position_velocity()[:3]
+    roll, pitch, yaw = af.read_euler()
+    assert ss.target is not None
+    target = ss.target.airframe.read_position_velocity()[:3]
+    frame = ss.render(rgb=False)
+    box = None
+    if cfg.detection:
+        box = projected_box(ss.camera, target, pos, quat_from_euler(roll, pitch, yaw))
+    near = depth_to_nearness(frame.depth_m, cfg.depth_range_m)
+    obs = counter3d_observation(cfg, near, box, ss.world.geofence.distances(*pos), pos, target)
+    return obs, math.dist(pos, target)
+
+
+def _classify(window: list[Any], yaw0: float) -> int | None:
+    """The period's action: the most frequent classification of its setpoints (yaw relative
+    to the heading at the period's start), else of its mean sticks."""
+    sps = [m for m in window if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"]
+    if sps:
+        votes = [a for a in (classify_setpoint(m, yaw0) for m in sps) if a is not None]
+        return max(set(votes), key=votes.count) if votes else None
+    sticks = [m for m in window if m.get_type() == "MANUAL_CONTROL"]
+    if sticks:
+        return classify_sticks(float(np.mean([m.x for m in sticks])),
+                               float(np.mean([m.z for m in sticks])),
+                               float(np.mean([m.r for m in sticks])))
+    return None
