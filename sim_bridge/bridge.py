@@ -284,7 +284,10 @@ class Bridge:
         n, e, d = af.read_position_velocity()[:3]
         roll, pitch, yaw = af.read_euler()
         frame = ss.render(rgb=False)
-        rng = ss.camera.config.max_range_m
+        # The environment's encoding range when the scenario defines one (the agent then sees
+        # exactly its training observation), else the camera's.
+        rng = float(ss.scenario.extra.get("env", {}).get("depth_range_m",
+                                                          ss.camera.config.max_range_m))
         near = depth_to_nearness(frame.depth_m, rng)
         roles = {t.vehicle.sysid: t.spec.role for t in ss.traffic}
         drones = [(v.sysid, roles.get(v.sysid, "random"),
