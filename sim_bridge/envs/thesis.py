@@ -19,7 +19,6 @@ import numpy as np
 from gymnasium import spaces
 
 from autopilot_emulator.messages import (
-    FRAME_BODY_NED,
     FRAME_LOCAL_NED,
     IGNORE_AX,
     IGNORE_AY,
@@ -440,4 +439,5 @@ class NavigationEnv(_ThesisEnv):
         return info
 
 
-__all__ = ["Counter2DEnv", "Counter3DEnv", "NavigationEnv", "FRAME_BODY_NED"]
+__all__ = ["Counter2DEnv", "Counter3DEnv", "NavigationEnv", "counter3d_observation",
+           "counter3d_setpoint"]
