@@ -31,6 +31,7 @@ from autopilot_emulator.commander import Commander
 from autopilot_emulator.messages import (
     ACCEPTED,
     DENIED,
+    FAILED,
     UNSUPPORTED,
     CommandLong,
     ManualControl,
@@ -546,7 +547,11 @@ class Endpoint:
         elif c == _CMD_GET_HOME:
             res = self._request_message(link, mavlink.MAVLINK_MSG_ID_HOME_POSITION, 0, now)
         else:
-            res = self.commander.handle_command(cmd, now)
+            try:
+                res = self.commander.handle_command(cmd, now)
+            except Exception as exc:  # noqa: BLE001 - a command that breaks is still ACKed
+                self.rejected.add("handler_error")
+                res = Result(FAILED, f"command {c} failed: {exc}")
         self._ack(link, cmd, res)
 
     def _ack(self, link: Link, cmd: CommandLong, res: Result) -> None:
