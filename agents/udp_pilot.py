@@ -19,6 +19,7 @@ import numpy as np
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
+from autopilot_emulator.commander import VehicleEstimate
 from autopilot_emulator.messages import MAIN_OFFBOARD, NavState, PositionTarget
 from sim_bridge.camera import PinholeCamera
 from sim_bridge.envs.core import SETPOINT_PERIOD_S, EnvConfig
@@ -30,12 +31,9 @@ from sim_bridge.world_channel import WorldFrame, WorldReceiver
 
 
 @dataclass
-class OwnState:
-    pos: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    vel: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    yaw: float = 0.0
-    roll: float = 0.0
-    pitch: float = 0.0
+class OwnState(VehicleEstimate):
+    """Own state from telemetry, plus the session's clock, mode and messages."""
+
     time_s: float = 0.0
     mode: NavState | None = None
     episode: str | None = None

@@ -31,14 +31,13 @@ from autopilot_emulator.mavlink_endpoint import COMPID, MemoryLink
 from autopilot_emulator.messages import FRAME_BODY_NED, IGNORE_YAW, NavState
 from autopilot_emulator.tlog import read_records
 from scenarios.presets import resolve
-from sim_bridge.bridge import SCENARIO_TAG, SimLoop
+from sim_bridge.bridge import SimLoop, parse_scenario_tag
 from sim_bridge.camera import depth_to_nearness
 from sim_bridge.envs.core import EnvConfig
 from sim_bridge.envs.observations import projected_box
 from sim_bridge.envs.rewards import reward_ch6
 from sim_bridge.envs.thesis import counter3d_observation
 from sim_bridge.frames import quat_from_euler, wrap_pi
-from sim_bridge.scenario import episode_variant_from_env_table
 from sim_bridge.scenario_sim import ScenarioSim
 
 
@@ -80,11 +79,9 @@ def tlog_demonstrations(path: str | Path, episode_id: int = -2_000_000) -> Trans
     for t_us, frame in records:
         msg = decoder.decode(bytearray(frame))
         if msg.get_srcSystem() == 1 and msg.get_srcComponent() == COMPID:
-            if msg.get_type() == "STATUSTEXT" and msg.text.startswith(SCENARIO_TAG):
-                tag = msg.text[len(SCENARIO_TAG):].split(" seed=")
-                name = name or tag[0]
-                if len(tag) > 1:
-                    seed = int(tag[1])
+            tag = parse_scenario_tag(msg.text) if msg.get_type() == "STATUSTEXT" else None
+            if tag is not None and name is None:
+                name, seed = tag[0], tag[1] or 0
         else:
             incoming.append((t_us - base, frame, msg))
     if name is None or name == "hover":
@@ -94,9 +91,7 @@ def tlog_demonstrations(path: str | Path, episode_id: int = -2_000_000) -> Trans
     if cfg.kind != "counter3d":
         raise ValueError(f"{path}: scenario {name} is a {cfg.kind} scenario; only counter3d "
                          "sessions convert")
-    world = spec.build_world()
-    spec = episode_variant_from_env_table(spec, world, np.random.default_rng(seed))
-    ss = ScenarioSim(spec, seed=seed, world=world)
+    ss = ScenarioSim.for_episode(spec, seed)
     loop = SimLoop(ss.sim, stepper=ss)
     link = MemoryLink()
     loop.endpoint(1).add_link(link.vehicle, "quiet")

@@ -36,7 +36,7 @@ from sim_bridge.airframe import AirframeConfig
 from sim_bridge.camera import depth_to_nearness
 from sim_bridge.frames import wrap_pi
 from sim_bridge.lockstep import LockstepSim
-from sim_bridge.scenario import Scenario, episode_variant_from_env_table
+from sim_bridge.scenario import Scenario
 from sim_bridge.scenario_sim import ScenarioSim
 from sim_bridge.world_channel import WorldPublisher
 from sim_bridge.world_channel import encode as encode_world
@@ -203,10 +203,7 @@ class Bridge:
             return build_scenario(cfg.scenario, cfg.seed), None
         if cfg.resolver is None:
             raise ValueError(f"unknown scenario {cfg.scenario!r}; known: {', '.join(SCENARIOS)}")
-        spec = cfg.resolver(cfg.scenario)
-        world = spec.build_world()
-        spec = episode_variant_from_env_table(spec, world, np.random.default_rng(cfg.seed))
-        ss = ScenarioSim(spec, seed=cfg.seed, world=world)
+        ss = ScenarioSim.for_episode(cfg.resolver(cfg.scenario), cfg.seed)
         return ss.sim, ss
 
     def open(self) -> list[str]:
@@ -355,6 +352,13 @@ class Bridge:
 
 
 # -- replay ------------------------------------------------------------------------------
+def parse_scenario_tag(text: str) -> tuple[str, int | None] | None:
+    """(scenario, seed) of the bridge's t = 0 STATUSTEXT ``scenario: NAME [seed=N]``."""
+    if not text.startswith(SCENARIO_TAG):
+        return None
+    name, _, seed = text[len(SCENARIO_TAG):].partition(" seed=")
+    return name, int(seed) if seed else None
+
 def _vehicle_sysid(decoder: Any, records: list[tuple[int, bytes]]) -> int:
     """The sysid of the autopilot that wrote the log: its first HEARTBEAT from compid 1."""
     for _, frame in records:
@@ -389,11 +393,10 @@ def replay(path: Path | str, scenario: str | None = None,
             mtype = msg.get_type()
             if mtype == "LOCAL_POSITION_NED":
                 recorded_pos.setdefault(msg.time_boot_ms, []).append((msg.x, msg.y, msg.z))
-            elif mtype == "STATUSTEXT" and msg.text.startswith(SCENARIO_TAG):
-                tag = msg.text[len(SCENARIO_TAG):].split(" seed=")
-                found_scenario = found_scenario or tag[0]
-                if len(tag) > 1 and found_seed is None:
-                    found_seed = int(tag[1])
+            elif mtype == "STATUSTEXT" and found_scenario is None:
+                tag = parse_scenario_tag(msg.text)
+                if tag is not None:
+                    found_scenario, found_seed = tag
         else:
             incoming.append((t_us - base_us, frame))
     name = scenario or found_scenario or "hover"
@@ -403,11 +406,7 @@ def replay(path: Path | str, scenario: str | None = None,
     else:
         if resolver is None:
             raise ValueError(f"tlog scenario {name!r} is not built in; pass a resolver")
-        spec = resolver(name)
-        world = spec.build_world()
-        seed = found_seed if found_seed is not None else 0
-        spec = episode_variant_from_env_table(spec, world, np.random.default_rng(seed))
-        ss = ScenarioSim(spec, seed=seed, world=world)
+        ss = ScenarioSim.for_episode(resolver(name), found_seed or 0)
         sim = ss.sim
         loop = SimLoop(sim, stepper=ss)
     ep = loop.endpoint(sysid)

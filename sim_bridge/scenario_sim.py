@@ -13,7 +13,7 @@ from sim_bridge.camera import Frame, PinholeCamera
 from sim_bridge.events import Event, EventMonitor
 from sim_bridge.frames import Quat, quat_from_euler
 from sim_bridge.lockstep import LockstepSim, Vehicle
-from sim_bridge.scenario import DroneSpec, Scenario
+from sim_bridge.scenario import DroneSpec, Scenario, episode_variant_from_env_table
 from sim_bridge.traffic import TrafficPilot
 from sim_bridge.world import World
 
@@ -53,6 +53,15 @@ class ScenarioSim:
                 self.target = v
         self.camera = PinholeCamera(scenario.camera)
         self.monitor = EventMonitor(self.world)
+
+    @classmethod
+    def for_episode(cls, scenario: Scenario, seed: int) -> ScenarioSim:
+        """The scenario's episode ``seed`` as the bridge runs it: its own world, the start
+        drawn by its ``[env]`` table's settings from ``seed``, traffic seeded by ``seed``
+        (replay and tlog conversion rebuild a recorded session with it)."""
+        world = scenario.build_world()
+        spec = episode_variant_from_env_table(scenario, world, np.random.default_rng(seed))
+        return cls(spec, seed=seed, world=world)
 
     @property
     def time_s(self) -> float:

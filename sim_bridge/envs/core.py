@@ -19,6 +19,7 @@ import gymnasium as gym
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
+from autopilot_emulator.commander import VehicleEstimate
 from autopilot_emulator.mavlink_client import MavClient
 from autopilot_emulator.mavlink_endpoint import Endpoint, MemoryLink
 from autopilot_emulator.messages import MAIN_OFFBOARD, PositionTarget
@@ -126,17 +127,6 @@ class EnvConfig:
 
 
 @dataclass
-class LearnerState:
-    """The learner's state as its MAVLink telemetry reports it."""
-
-    pos: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    vel: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    roll: float = 0.0
-    pitch: float = 0.0
-    yaw: float = 0.0
-
-
-@dataclass
 class StepOutcome:
     outcome: str | None = None
     category: str | None = None
@@ -159,7 +149,8 @@ class MavlinkPilotEnv(gym.Env):  # type: ignore[type-arg]
         self.world = scenario.build_world()
         self.ss: ScenarioSim | None = None
         self._frame: Frame | None = None
-        self.state = LearnerState()
+        self.state = VehicleEstimate()
+        """The learner's state as its MAVLink telemetry reports it."""
         self.steps = 0
         self.mavlink_stats = {"sent": 0, "received": 0}
 
