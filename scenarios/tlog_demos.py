@@ -24,14 +24,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from pymavlink.dialects.v20 import common as mavlink
 
 from agents.replay import Transitions
 from autopilot_emulator.mavlink_endpoint import COMPID, MemoryLink
 from autopilot_emulator.messages import FRAME_BODY_NED, IGNORE_YAW, NavState
-from autopilot_emulator.tlog import read_records
 from scenarios.presets import resolve
-from sim_bridge.bridge import SimLoop, parse_scenario_tag
+from sim_bridge.bridge import SimLoop, open_tlog, parse_scenario_tag
 from sim_bridge.camera import depth_to_nearness
 from sim_bridge.envs.core import EnvConfig
 from sim_bridge.envs.observations import projected_box
@@ -69,12 +67,7 @@ def classify_sticks(x: float, z: float, r: float) -> int | None:
 
 def tlog_demonstrations(path: str | Path, episode_id: int = -2_000_000) -> Transitions:
     """Counter3D transitions of the recorded session at ``path`` (see the module doc)."""
-    records = read_records(path)
-    if not records:
-        raise ValueError(f"{path}: empty tlog")
-    decoder = mavlink.MAVLink(None)
-    decoder.robust_parsing = True
-    base = records[0][0]
+    records, decoder, base = open_tlog(path)
     name, seed, incoming = None, 0, []
     for t_us, frame in records:
         msg = decoder.decode(bytearray(frame))

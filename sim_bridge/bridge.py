@@ -352,6 +352,17 @@ class Bridge:
 
 
 # -- replay ------------------------------------------------------------------------------
+def open_tlog(path: Path | str) -> tuple[list[tuple[int, bytes]], Any, int]:
+    """A recorded session's records, a robust decoder for them and the first timestamp (us;
+    each record's simulated time is its timestamp minus this)."""
+    records = read_records(path)
+    if not records:
+        raise ValueError(f"{path}: empty tlog")
+    decoder = mavlink.MAVLink(None)
+    decoder.robust_parsing = True
+    return records, decoder, records[0][0]
+
+
 def parse_scenario_tag(text: str) -> tuple[str, int | None] | None:
     """(scenario, seed) of the bridge's t = 0 STATUSTEXT ``scenario: NAME [seed=N]``."""
     if not text.startswith(SCENARIO_TAG):
@@ -376,12 +387,7 @@ def replay(path: Path | str, scenario: str | None = None,
     Returns the figures, including ``max_position_deviation_m`` between each recorded
     LOCAL_POSITION_NED and the re-simulated position at the same time (float32, as sent).
     """
-    records = read_records(path)
-    if not records:
-        raise ValueError(f"{path}: empty tlog")
-    decoder = mavlink.MAVLink(None)
-    decoder.robust_parsing = True
-    base_us = records[0][0]
+    records, decoder, base_us = open_tlog(path)
     sysid = _vehicle_sysid(decoder, records)
     incoming: list[tuple[int, bytes]] = []
     recorded_pos: dict[int, list[tuple[float, float, float]]] = {}
