@@ -8,13 +8,22 @@ step the rate controller and the mixer, and the four ESC commands are written. T
 Hz on a Pixhawk) at the rates a 250 Hz physics step affords in Python; profiling showed the
 attitude step is the costliest part of the inner loop. Nothing here knows JSBSim: ``io`` is
 any object with the ``VehicleIO`` methods.
+
+The inner loop (attitude, rate, mixer) runs in one of two backends with bit-identical results:
+``compiled`` (``inner_loop.c`` through ctypes, ~10x cheaper) or ``python`` (the reference
+classes in control.py and mixer.py). ``inner_loop="auto"`` takes the compiled one where a C
+compiler works and otherwise warns once and runs Python; the environment variable
+``COUNTERDRONE_INNER_LOOP`` (``compiled`` / ``python``) overrides ``auto``.
 """
 
 from __future__ import annotations
 
 import math
+import os
+import warnings
 from typing import Protocol
 
+from autopilot_emulator import compiled
 from autopilot_emulator.commander import Commander, ControlSetpoint, VehicleEstimate
 from autopilot_emulator.control import (
     AttitudeController,
@@ -25,6 +34,9 @@ from autopilot_emulator.control import (
 from autopilot_emulator.mixer import QuadXMixer
 from autopilot_emulator.params import Parameters
 from sim_bridge.frames import GeoOrigin, Quat, Vec3, quat_from_euler, wrap_pi
+
+INNER_LOOPS = ("auto", "compiled", "python")
+_warned_fallback = False
 
 ARMED_IDLE_ESC = 0.055
 """ESC command of armed, spinning-but-idle motors on the ground (PX4 DSHOT_MIN default)."""
@@ -52,6 +64,7 @@ class Autopilot:
         position_hz: float = 50.0,
         origin: GeoOrigin | None = None,
         attitude_hz: float = 125.0,
+        inner_loop: str = "auto",
     ) -> None:
         div = physics_hz / position_hz
         if position_hz < 50.0 or abs(div - round(div)) > 1e-9:
@@ -82,12 +95,30 @@ class Autopilot:
         self.rates_sp: Vec3 = (0.0, 0.0, 0.0)
         self.torque: Vec3 = (0.0, 0.0, 0.0)
         self._fixed_esc: float | None = 0.0
+        self.inner_loop = _choose_inner_loop(inner_loop)
+        """The backend in use: ``compiled`` or ``python``."""
+        self._c = (compiled.CompiledInnerLoop(self.params, self.physics_dt)
+                   if self.inner_loop == "compiled" else None)
 
     def _on_param(self, name: str, value: float) -> None:
         self.pos_ctrl.configure(self.params)
         self.att_ctrl.configure(self.params)
         self.rate_ctrl.configure(self.params)
         self.mixer.set_thrust_model(self.params["THR_MDL_FAC"])
+        if self._c is not None:
+            self._c.configure(self.params)
+
+    @property
+    def mixer_faults(self) -> int:
+        """Mixes refused for a NaN input (motors stopped), either backend."""
+        return self._c.faults if self._c is not None else self.mixer.faults
+
+    @property
+    def motor_thrusts(self) -> tuple[float, float, float, float]:
+        """Normalised motor thrusts of the last mix."""
+        if self._c is not None:
+            return tuple(self._c.state.thrusts)  # type: ignore[return-value]
+        return self.mixer.thrusts
 
     def step(self, io: VehicleIO) -> None:
         """One physics-rate control step: write the ESC commands for the coming step."""
@@ -98,6 +129,18 @@ class Autopilot:
         fixed = self._fixed_esc
         if fixed is not None:
             io.set_motor_commands(fixed, fixed, fixed, fixed)
+            return
+        c = self._c
+        if c is not None:
+            if tick % self._att_div == 0:
+                phi, theta, psi = io.read_euler()
+                p, q, r = io.read_rates()
+                c.step_attitude_rate(c.ref, phi, theta, psi, p, q, r)
+            else:
+                p, q, r = io.read_rates()
+                c.step_rate(c.ref, p, q, r)
+            e = c.state.esc
+            io.set_motor_commands(e[0], e[1], e[2], e[3])
             return
         if tick % self._att_div == 0:
             phi, theta, psi = io.read_euler()
@@ -127,6 +170,9 @@ class Autopilot:
             self.pos_ctrl.reset()
             self.rate_ctrl.reset()
             self.thrust = cmd.thrust_sp = 0.0
+            if self._c is not None:
+                self._c.reset_rate()
+                self._c.state.thrust = 0.0
             return
         self._fixed_esc = None
         yaw_sp = yaw if math.isnan(sp.yaw) else sp.yaw
@@ -139,3 +185,35 @@ class Autopilot:
             self.q_sp, self.thrust = thrust_to_attitude(thr, yaw_sp)
         self.yawspeed = sp.yawspeed
         cmd.thrust_sp = self.thrust
+        c = self._c
+        if c is not None:
+            st = c.state
+            qs = self.q_sp
+            st.q_sp[0], st.q_sp[1], st.q_sp[2], st.q_sp[3] = qs[0], qs[1], qs[2], qs[3]
+            st.thrust = self.thrust
+            st.yawspeed = self.yawspeed
+            st.landed = cmd.landed
+
+
+def _choose_inner_loop(choice: str) -> str:
+    """Resolve ``auto`` (and the environment override) to an available backend."""
+    global _warned_fallback
+    if choice not in INNER_LOOPS:
+        raise ValueError(f"inner_loop must be one of {INNER_LOOPS}, got {choice!r}")
+    if choice == "auto":
+        choice = os.environ.get("COUNTERDRONE_INNER_LOOP", "auto") or "auto"
+        if choice not in INNER_LOOPS:
+            raise ValueError(f"COUNTERDRONE_INNER_LOOP must be one of {INNER_LOOPS}, got "
+                             f"{choice!r}")
+    if choice == "python":
+        return "python"
+    if compiled.available():
+        return "compiled"
+    if choice == "compiled":
+        raise RuntimeError(f"compiled inner loop unavailable: {compiled.unavailable_reason()}")
+    if not _warned_fallback:
+        _warned_fallback = True
+        warnings.warn("compiled inner loop unavailable "
+                      f"({compiled.unavailable_reason()}); running the Python reference, "
+                      "several times slower", RuntimeWarning, stacklevel=3)
+    return "python"

@@ -1,32 +1,45 @@
 """The F450 quadcopter of the jsbsim package, driven by four ESC commands.
 
-The model is loaded from the jsbsim package's own aircraft folder (``aircraft/F450``, DJI E305
-motors with 9450 propellers). The model's FlightControl.xml has its own pilot-input PIDs and
-mixer; they are kept out of the loop:
+The model is the jsbsim package's own F450 (``aircraft/F450``, DJI E305 motors with 9450
+propellers: its mass, inertia, gear, propulsion and aerodynamics files, read from the installed
+package). Two ways to load it:
 
-- the Effectors system (``fcs/cmdEsc*_nd`` -> ``fcs/throttle-pos-norm[i]``) runs before the
-  FlightControl channels within each frame, so a command written to ``fcs/cmdEsc*_nd`` before
-  ``run()`` reaches the motors unchanged in that same frame, and the FCS's own mixer output,
-  written back into ``fcs/cmdEsc*_nd`` afterwards, never does (we rewrite it every frame);
-- the FCS's stability augmentation is disengaged (``fcs/ScasEngage`` = 0) and its pilot inputs
-  held at zero, so its summers compute zero anyway.
+- ``model="lean"`` (default): the package's model files, less the systems that do nothing for
+  us: FlightControl.xml (the model's own pilot-input PIDs and mixer, whose output never reaches
+  the motors: see below) and the IMU/baro/GPS sensor systems (noise models of sensors nobody
+  reads; the autopilot flies on the FDM state). In their place one system declares the four
+  ``fcs/cmdEsc*_nd`` inputs of the Effectors. Those three systems were half of the F450's cost
+  per frame (16 -> 8 us on the dev machine); the flight is bit-identical (a test flies both).
+  The derived folder is generated from the installed package once per machine (see
+  ``lean_model_root``).
+- ``model="packaged"``: the package's folder as shipped. Its FlightControl.xml is kept out of
+  the loop: the Effectors system (``fcs/cmdEsc*_nd`` -> ``fcs/throttle-pos-norm[i]``) runs
+  before the FlightControl channels within each frame, so a command written to
+  ``fcs/cmdEsc*_nd`` before ``run()`` reaches the motors unchanged in that same frame, and the
+  FCS's own mixer output, written back into ``fcs/cmdEsc*_nd`` afterwards, never does (we
+  rewrite it every frame); its stability augmentation is disengaged (``fcs/ScasEngage`` = 0)
+  and its pilot inputs held at zero, so its summers compute zero anyway.
 
-``tests/test_airframe.py`` pins both facts. Motor order is PX4's quad X and JSBSim's engine
+``tests/test_airframe.py`` pins these facts. Motor order is PX4's quad X and JSBSim's engine
 order alike: 0 front right (CCW), 1 aft left (CCW), 2 front left (CW), 3 aft right (CW).
 """
 
 from __future__ import annotations
 
 import ctypes
+import hashlib
 import math
 import os
+import shutil
 import sys
+import tempfile
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 
 import jsbsim
 
+from sim_bridge.cache import cache_dir
 from sim_bridge.frames import (
     FT_TO_M,
     LBF_TO_N,
@@ -72,6 +85,9 @@ class AirframeConfig:
     severe. Seeded by ``turbulence_seed``."""
     turbulence_seed: int = 0
     """Seed of JSBSim's turbulence generator (deterministic for the same seed)."""
+    model: str = "lean"
+    """``lean`` (the package's F450 less its unused FCS and sensor systems) or ``packaged``
+    (the package's folder as shipped); both fly identically."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -121,6 +137,70 @@ def quiet_stdio() -> Iterator[None]:
             os.close(fd)
 
 
+LEAN_DROPPED = (
+    '<flight_control file="FlightControl.xml"/>',
+    '<system file="SensorImu.xml"/>',
+    '<system file="SensorBaro.xml"/>',
+    '<system file="SensorGps.xml"/>',
+)
+"""The lines of the package's F450.xml the lean model leaves out."""
+LEAN_ESC_SYSTEM = "CounterdroneEscInputs"
+_ESC_DECLARATIONS = """<?xml version="1.0"?>
+<!-- counterdrone: the four ESC commands, written by the autopilot before every frame. -->
+<system name="CounterdroneEscInputs">
+%s
+</system>
+"""
+_lean_root: str | None = None
+
+
+def lean_model_root() -> str:
+    """JSBSim root folder holding the lean F450 (``aircraft/F450``), made once per machine.
+
+    Derived from the installed package's F450 folder: the same files, F450.xml less the
+    ``LEAN_DROPPED`` lines and with the ESC declarations in their place ahead of the Effectors.
+    The folder name hashes the source files, so a jsbsim upgrade makes a new one; it is built
+    in a scratch folder and renamed into place, so processes racing to build it are safe.
+    Engines and systems still come from the package (set on each FDM).
+    """
+    global _lean_root
+    if _lean_root is not None:
+        return _lean_root
+    src = os.path.join(jsbsim.get_default_root_dir(), "aircraft", "F450")
+    digest = hashlib.sha256(jsbsim.__version__.encode())
+    for name in sorted(os.listdir(src)):
+        with open(os.path.join(src, name), "rb") as f:
+            digest.update(name.encode() + f.read())
+    cache = cache_dir()
+    root = os.path.join(cache, f"counterdrone-f450-lean-{digest.hexdigest()[:16]}")
+    if not os.path.isfile(os.path.join(root, "aircraft", "F450", "F450.xml")):
+        scratch = tempfile.mkdtemp(prefix="counterdrone-f450-", dir=cache)
+        dst = os.path.join(scratch, "aircraft", "F450")
+        shutil.copytree(src, dst)
+        with open(os.path.join(dst, "F450.xml")) as f:
+            xml = f.read()
+        for line in LEAN_DROPPED:
+            if line not in xml:
+                raise RuntimeError(f"the installed F450.xml has no {line!r}: cannot derive "
+                                   "the lean model; use AirframeConfig(model='packaged')")
+            xml = xml.replace(line, "")
+        effectors = '<system file="Effectors.xml"/>'
+        if effectors not in xml:
+            raise RuntimeError("the installed F450.xml has no Effectors system")
+        xml = xml.replace(effectors, f'<system file="{LEAN_ESC_SYSTEM}.xml"/>\n    {effectors}')
+        with open(os.path.join(dst, "F450.xml"), "w") as f:
+            f.write(xml)
+        decl = "\n".join(f'  <property value="0.0">{p}</property>' for p in ESC_PROPERTIES)
+        with open(os.path.join(dst, f"{LEAN_ESC_SYSTEM}.xml"), "w") as f:
+            f.write(_ESC_DECLARATIONS % decl)
+        try:
+            os.rename(scratch, root)
+        except OSError:  # another process got there first
+            shutil.rmtree(scratch, ignore_errors=True)
+    _lean_root = root
+    return root
+
+
 def _set_weather(fdm: jsbsim.FGFDMExec, cfg: AirframeConfig) -> None:
     """Steady wind and Dryden turbulence through JSBSim's own atmosphere model."""
     wn, we, wd = cfg.wind_ned_m_s
@@ -147,9 +227,19 @@ class F450Airframe:
         if cfg.physics_hz < 250.0:
             raise ValueError(f"physics_hz must be >= 250, got {cfg.physics_hz}")
         self.dt = 1.0 / cfg.physics_hz
+        package_root = jsbsim.get_default_root_dir()
+        if cfg.model == "lean":
+            root = lean_model_root()
+        elif cfg.model == "packaged":
+            root = package_root
+        else:
+            raise ValueError(f"model must be 'lean' or 'packaged', got {cfg.model!r}")
         with quiet_stdio():
-            fdm = jsbsim.FGFDMExec(jsbsim.get_default_root_dir())
+            fdm = jsbsim.FGFDMExec(root)
             fdm.set_debug_level(0)
+            if root != package_root:
+                fdm.set_engine_path(os.path.join(package_root, "engine"))
+                fdm.set_systems_path(os.path.join(package_root, "systems"))
             if not fdm.load_model("F450"):
                 raise RuntimeError("jsbsim could not load its F450 model")
             fdm.set_dt(self.dt)
@@ -160,10 +250,11 @@ class F450Airframe:
             fdm["ic/h-agl-ft"] = max(cfg.start_alt_m, REST_CG_HEIGHT_M) * M_TO_FT
             fdm["ic/psi-true-rad"] = cfg.start_yaw_rad
             fdm["ic/u-fps"] = fdm["ic/v-fps"] = fdm["ic/w-fps"] = 0.0
-            # Disengage the model's own stability augmentation and zero its pilot inputs.
-            for prop in ("fcs/ScasEngage", "fcs/throttle-cmd-norm", "fcs/aileron-cmd-norm",
-                         "fcs/elevator-cmd-norm", "fcs/rudder-cmd-norm"):
-                fdm[prop] = 0.0
+            if cfg.model == "packaged":
+                # Disengage the model's own stability augmentation and zero its pilot inputs.
+                for prop in ("fcs/ScasEngage", "fcs/throttle-cmd-norm", "fcs/aileron-cmd-norm",
+                             "fcs/elevator-cmd-norm", "fcs/rudder-cmd-norm"):
+                    fdm[prop] = 0.0
             if not fdm.run_ic():
                 raise RuntimeError("jsbsim rejected the F450 initial conditions")
             _set_weather(fdm, cfg)

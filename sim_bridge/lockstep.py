@@ -34,8 +34,10 @@ class LockstepSim:
     """Vehicles stepped together at one physics rate."""
 
     def __init__(self, physics_hz: float = 250.0, position_hz: float = 50.0,
-                 seed: int = 0) -> None:
+                 seed: int = 0, inner_loop: str = "auto") -> None:
         self.physics_hz = physics_hz
+        self.inner_loop = inner_loop
+        """Autopilot inner-loop backend of the vehicles (``Autopilot``'s ``inner_loop``)."""
         self.position_hz = position_hz
         self.dt = 1.0 / physics_hz
         self.seed = seed
@@ -62,7 +64,8 @@ class LockstepSim:
         sysid = sysid if sysid is not None else len(self.vehicles) + 1
         prm = Parameters({"MAV_SYS_ID": sysid, **(params or {})})
         airframe = F450Airframe(cfg)
-        ap = Autopilot(prm, self.physics_hz, self.position_hz, cfg.origin)
+        ap = Autopilot(prm, self.physics_hz, self.position_hz, cfg.origin,
+                       inner_loop=self.inner_loop)
         vehicle = Vehicle(sysid, airframe, ap)
         if airborne:
             if cfg.start_alt_m <= 0.0:

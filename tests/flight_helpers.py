@@ -23,8 +23,8 @@ class Flight:
     """One vehicle in lockstep with convenience calls returning the commander's Result."""
 
     def __init__(self, params: dict[str, float] | None = None,
-                 config: AirframeConfig | None = None) -> None:
-        self.sim = LockstepSim()
+                 config: AirframeConfig | None = None, inner_loop: str = "auto") -> None:
+        self.sim = LockstepSim(inner_loop=inner_loop)
         self.v: Vehicle = self.sim.add_vehicle(config, params)
         self.cmd = self.v.autopilot.commander
         self.client = ScriptedClient(self.sim, self.v)

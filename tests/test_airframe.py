@@ -15,7 +15,7 @@ FCS_MIXER_OUTPUTS = ("fcs/cmdFR_nd", "fcs/cmdAL_nd", "fcs/cmdFL_nd", "fcs/cmdAR_
 def test_esc_commands_reach_the_motors_unchanged_and_fcs_mixer_stays_out():
     """The FCS-bypass proof: every frame, throttle-pos-norm[i] equals our command exactly,
     while the model's own FCS mixer contributes nothing, even with the vehicle rotating."""
-    af = F450Airframe(AirframeConfig(start_alt_m=30.0))
+    af = F450Airframe(AirframeConfig(start_alt_m=30.0, model="packaged"))
     fdm = af.fdm
     assert fdm["fcs/ScasEngage"] == 0.0
     for k in range(400):
@@ -34,10 +34,63 @@ def test_esc_commands_reach_the_motors_unchanged_and_fcs_mixer_stays_out():
 def test_fcs_rewrites_the_esc_property_so_we_must_write_every_frame():
     """Pins the JSBSim quirk the airframe relies on: after run() the FCS summer has written
     its own (zero) value back into fcs/cmdEsc*_nd."""
-    af = F450Airframe(AirframeConfig(start_alt_m=30.0))
+    af = F450Airframe(AirframeConfig(start_alt_m=30.0, model="packaged"))
     af.set_motor_commands(0.5, 0.5, 0.5, 0.5)
     af.step()
     assert [af.fdm[p] for p in ESC_PROPERTIES] == [0.0] * 4
+
+
+def _fly_pattern(af: F450Airframe, frames: int) -> list[tuple[float, ...]]:
+    """Asymmetric, time-varying commands (the body rolls, pitches and yaws); full states."""
+    out = []
+    for k in range(frames):
+        af.set_motor_commands(0.45 + 0.05 * math.sin(0.05 * k), 0.40,
+                              0.43 + 0.04 * math.cos(0.07 * k), 0.41)
+        af.step()
+        s = af.state()
+        out.append((*s.position_ned_m, *s.velocity_ned_m_s, *s.euler_rad, *s.rates_frd_rad_s,
+                    *s.specific_force_frd_m_s2, *s.motor_rpm))
+    return out
+
+
+def test_lean_model_flies_bit_identically_to_the_packaged_one():
+    """Dropping the model's FlightControl and sensor systems changes nothing in the flight:
+    same commands, same state to the last bit, tumbling in the air for 6 s and taking off
+    from and settling back onto the gear."""
+    cfgs = [AirframeConfig(start_alt_m=30.0, model=m) for m in ("packaged", "lean")]
+    packaged, lean = (_fly_pattern(F450Airframe(c), 1500) for c in cfgs)
+    assert packaged == lean
+    assert max(abs(v) for v in packaged[-1][9:12]) > 0.1  # it really was rotating
+    runs = []
+    for model in ("packaged", "lean"):
+        af = F450Airframe(AirframeConfig(model=model))
+        states = []
+        for k in range(1500):
+            u = 0.5 if k < 300 else 0.38
+            af.set_motor_commands(u, u, u, u)
+            af.step()
+            states.append(af.state())
+        runs.append(states)
+    assert runs[0] == runs[1]
+    assert min(s.position_ned_m[2] for s in runs[0]) < -1.0  # it took off
+    assert any(s.on_ground for s in runs[0][600:])  # and came back down
+
+
+def test_lean_model_has_no_fcs_and_keeps_our_commands():
+    af = F450Airframe(AirframeConfig(start_alt_m=30.0))
+    assert af.config.model == "lean"
+    pm = af.fdm.get_property_manager()
+    assert pm.get_node("fcs/ScasEngage") is None
+    assert pm.get_node("sensor/imu/gyroZ_rps") is None
+    af.set_motor_commands(0.5, 0.25, 0.5, 0.25)
+    af.step()
+    assert [af.fdm[p] for p in ESC_PROPERTIES] == [0.5, 0.25, 0.5, 0.25]
+    assert [af.fdm[f"fcs/throttle-pos-norm[{i}]"] for i in range(4)] == [0.5, 0.25, 0.5, 0.25]
+
+
+def test_unknown_model_refused():
+    with pytest.raises(ValueError, match="model"):
+        F450Airframe(AirframeConfig(model="f450"))
 
 
 def test_motor_order_and_rpm():

@@ -1,0 +1,149 @@
+"""The compiled inner loop (inner_loop.c) flies exactly as the Python reference controllers.
+
+Both backends fly the same mission in lockstep: take-off, OFFBOARD velocity steps with yaw
+rate (hard enough to saturate the mixer), STABILIZED sticks (attitude setpoints), a full-stick
+yaw, landing and disarm. Every ESC command and every state must agree to the last bit.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+
+import pytest
+
+from autopilot_emulator import autopilot as autopilot_module
+from autopilot_emulator import compiled
+from autopilot_emulator.autopilot import Autopilot
+from autopilot_emulator.messages import NavState, PositionTarget
+from tests.flight_helpers import LAND, Flight
+
+needs_compiler = pytest.mark.skipif(not compiled.available(),
+                                    reason=f"no compiled inner loop: "
+                                           f"{compiled.unavailable_reason()}")
+
+
+def _record(inner_loop: str) -> tuple[list[tuple[float, ...]], Flight]:
+    f = Flight(inner_loop=inner_loop)
+    assert f.v.autopilot.inner_loop == inner_loop
+    trace: list[tuple[float, ...]] = []
+    af = f.v.airframe
+
+    def log() -> None:
+        trace.append((*af.motor_commands, *af.read_rates(), *af.read_euler(),
+                      *af.read_position_velocity()))
+
+    def run(seconds: float) -> None:
+        f.sim.run(seconds, every_step=log)
+
+    f.takeoff(8.0)
+    for _ in range(3):  # the OFFBOARD stream must be alive before the switch
+        f.setpoint(PositionTarget.velocity_ned(0.0, 0.0, 0.0))
+        run(0.1)
+    assert f.set_mode(NavState.OFFBOARD).accepted
+    for vn, ve, vd, yr in ((12.0, 0.0, 0.0, 0.0), (-12.0, 8.0, -3.0, 2.5), (0.0, -10.0, 3.0, -4.0),
+                           (0.0, 0.0, 0.0, 0.0)):
+        for _ in range(20):
+            f.setpoint(PositionTarget.velocity_ned(vn, ve, vd, yaw_rate=yr))
+            run(0.1)
+    def sticks(seconds: float, x: int = 0, y: int = 0, z: int = 500, r: int = 0) -> None:
+        for _ in range(int(round(seconds * 25))):
+            f.sticks(x, y, z, r)
+            run(0.04)
+
+    sticks(0.2)
+    assert f.set_mode(NavState.STABILIZED).accepted
+    sticks(1.0, x=600, y=-400, z=560, r=1000)
+    sticks(1.0, x=-1000, y=1000, z=520, r=-1000)
+    sticks(1.5)
+    assert f.set_mode(NavState.POSCTL).accepted
+    sticks(2.0)
+    assert f.command(LAND).accepted
+    for _ in range(120):
+        run(0.5)
+        if not f.cmd.armed:
+            break
+    assert not f.cmd.armed
+    run(1.0)
+    return trace, f
+
+
+@needs_compiler
+def test_compiled_inner_loop_is_bit_identical_to_the_python_reference() -> None:
+    python, fp = _record("python")
+    fast, fc = _record("compiled")
+    assert len(python) == len(fast) > 5000
+    for k, (a, b) in enumerate(zip(python, fast)):
+        assert a == b, f"step {k}: {a} != {b}"
+    # The mission drove a motor to full command (the mixer's saturation handling ran) and
+    # yawed hard (r, rad/s).
+    assert max(max(t[:4]) for t in python) == 1.0
+    assert max(abs(t[6]) for t in python) > 1.0
+    assert fc.v.autopilot.mixer_faults == fp.v.autopilot.mixer_faults == 0
+
+
+@needs_compiler
+def test_parameter_change_reaches_the_compiled_gains() -> None:
+    ap = Autopilot(inner_loop="compiled")
+    assert ap._c is not None
+    ap.params.set("MC_ROLLRATE_P", 0.31)
+    assert ap._c.state.rate_kp[0] == 0.31
+    ap.params.set("THR_MDL_FAC", 0.0)
+    assert ap._c.state.mdl_inv2f == 0.0
+
+
+@needs_compiler
+def test_nan_torque_stops_the_motors_and_counts_a_fault() -> None:
+    ap = Autopilot(inner_loop="compiled")
+    c = ap._c
+    assert c is not None
+    c.state.thrust = 0.5
+    c.step_rate(c.ref, math.nan, 0.0, 0.0)
+    assert list(c.state.esc) == [0.0] * 4
+    assert ap.mixer_faults == 1
+
+
+def test_unknown_backend_refused(monkeypatch: pytest.MonkeyPatch) -> None:
+    with pytest.raises(ValueError, match="inner_loop"):
+        Autopilot(inner_loop="fortran")
+    monkeypatch.setenv("COUNTERDRONE_INNER_LOOP", "fortran")
+    with pytest.raises(ValueError, match="COUNTERDRONE_INNER_LOOP"):
+        Autopilot()
+
+
+def test_environment_variable_selects_the_reference(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("COUNTERDRONE_INNER_LOOP", "python")
+    assert Autopilot().inner_loop == "python"
+
+
+def test_without_a_compiler_auto_falls_back_with_a_warning(
+        monkeypatch: pytest.MonkeyPatch, tmp_path) -> None:  # noqa: ANN001
+    """No compiler on PATH and no cached library: ``auto`` runs Python and says why once;
+    ``compiled`` refuses with the reason."""
+    monkeypatch.delenv("COUNTERDRONE_INNER_LOOP", raising=False)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    monkeypatch.setenv("CC", "no-such-compiler-counterdrone")
+    monkeypatch.setattr(compiled, "_lib", None)
+    monkeypatch.setattr(compiled, "_error", None)
+    monkeypatch.setattr(autopilot_module, "_warned_fallback", False)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        assert Autopilot().inner_loop == "python"
+        assert Autopilot().inner_loop == "python"
+    assert len([w for w in caught if "no C compiler" in str(w.message)]) == 1
+    with pytest.raises(RuntimeError, match="no C compiler"):
+        Autopilot(inner_loop="compiled")
+
+
+def test_a_compile_error_is_reported(monkeypatch: pytest.MonkeyPatch, tmp_path) -> None:  # noqa: ANN001
+    bad = tmp_path / "broken.c"
+    bad.write_text("this is not C;\n")
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    monkeypatch.setattr(compiled, "SOURCE", str(bad))
+    monkeypatch.setattr(compiled, "_lib", None)
+    monkeypatch.setattr(compiled, "_error", None)
+    if compiled._compiler() is None:
+        pytest.skip("no C compiler")
+    assert not compiled.available()
+    assert "failed" in (compiled.unavailable_reason() or "")
+    assert not list(tmp_path.glob("counterdrone-inner-loop-*"))  # no half-built library left
