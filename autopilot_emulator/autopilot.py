@@ -134,11 +134,11 @@ class Autopilot:
         if c is not None:
             if tick % self._att_div == 0:
                 phi, theta, psi = io.read_euler()
-                p, q, r = io.read_rates()
-                c.step_attitude_rate(c.ref, phi, theta, psi, p, q, r)
+                rp, rq, rr = io.read_rates()
+                c.step_attitude_rate(c.ref, phi, theta, psi, rp, rq, rr)
             else:
-                p, q, r = io.read_rates()
-                c.step_rate(c.ref, p, q, r)
+                rp, rq, rr = io.read_rates()
+                c.step_rate(c.ref, rp, rq, rr)
             e = c.state.esc
             io.set_motor_commands(e[0], e[1], e[2], e[3])
             return

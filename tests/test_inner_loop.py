@@ -73,7 +73,7 @@ def test_compiled_inner_loop_is_bit_identical_to_the_python_reference() -> None:
     python, fp = _record("python")
     fast, fc = _record("compiled")
     assert len(python) == len(fast) > 5000
-    for k, (a, b) in enumerate(zip(python, fast)):
+    for k, (a, b) in enumerate(zip(python, fast, strict=True)):
         assert a == b, f"step {k}: {a} != {b}"
     # The mission drove a motor to full command (the mixer's saturation handling ran) and
     # yawed hard (r, rad/s).
