@@ -43,15 +43,24 @@ class Event:
     detail: str = ""
 
 
-MAX_SPEED_M_S = 40.0
-"""Upper bound on any drone's speed, used to skip obstacle-distance queries while a drone
-provably cannot have reached an obstacle since the last query (an F450 tops out near 20 m/s,
-free fall from the 40 m ceiling reaches 28 m/s)."""
+MAX_ACCEL_M_S2 = 80.0
+"""Upper bound on any drone's acceleration, used to skip obstacle-distance queries while a
+drone provably cannot have reached an obstacle since the last query. The F450's four motors
+at full command give 54.5 N (39 m/s^2 on 1.4 kg, less with airspeed); with gravity that is
+under 49 m/s^2, and the bound doubles it for drag and gusts."""
+
+
+def reach_time_s(gap_m: float, speed_m_s: float, accel_m_s2: float = MAX_ACCEL_M_S2) -> float:
+    """Shortest time in which a body at ``speed_m_s`` accelerating at most ``accel_m_s2`` can
+    cover ``gap_m``: the positive root of v t + a t^2 / 2 = gap."""
+    if gap_m <= 0.0:
+        return 0.0
+    return 2.0 * gap_m / (speed_m_s + math.sqrt(speed_m_s * speed_m_s + 2.0 * accel_m_s2 * gap_m))
 
 
 class EventMonitor:
     """Checks events; remembers, per drone, until when no static obstacle can be within reach
-    (distance at the last query minus the radius, over MAX_SPEED_M_S): the exact mesh query
+    (``reach_time_s`` of the gap at the last query with the speed then): the exact mesh query
     runs only when a drone may be near something."""
 
     def __init__(self, world: World) -> None:
@@ -65,7 +74,12 @@ class EventMonitor:
         """All events of this instant, learner's first."""
         world = self.world
         events: list[Event] = []
-        pos = {v.sysid: v.airframe.read_position_velocity()[:3] for v in vehicles}
+        pos = {}
+        speed = {}
+        for v in vehicles:
+            n, e, d, vn, ve, vd = v.airframe.read_position_velocity()
+            pos[v.sysid] = (n, e, d)
+            speed[v.sysid] = math.sqrt(vn * vn + ve * ve + vd * vd)
         lp = pos[learner.sysid]
         if target is not None and math.dist(lp, pos[target.sysid]) <= catch_radius_m:
             events.append(Event("catch", "target", learner.sysid, lp, now, target.sysid))
@@ -78,7 +92,8 @@ class EventMonitor:
                     events.append(Event("collision", c, v.sysid, pos[v.sysid], now,
                                         detail=f"{d:.2f} m"))
                 else:
-                    self._safe_until[v.sysid] = now + (d - DRONE_RADIUS_M) / MAX_SPEED_M_S
+                    self._safe_until[v.sysid] = now + reach_time_s(
+                        float(d) - DRONE_RADIUS_M, speed[v.sysid])
         for v in vehicles:
             p = pos[v.sysid]
             crash = v.airframe.crashed

@@ -335,3 +335,48 @@ def test_wind_and_turbulence_are_flown_through_and_seeded():
     assert pitch > math.radians(0.5)  # leaning into the northerly wind (nose up)
     with pytest.raises(ScenarioError, match="turbulence_severity"):
         _scenario(wind={"turbulence_severity": 9})
+
+
+def test_reach_time_bounds_the_travel():
+    from sim_bridge.events import MAX_ACCEL_M_S2, reach_time_s
+
+    assert reach_time_s(0.0, 5.0) == 0.0
+    assert reach_time_s(-1.0, 5.0) == 0.0
+    assert reach_time_s(10.0, 0.0) == pytest.approx(math.sqrt(2 * 10.0 / MAX_ACCEL_M_S2))
+    for gap, v in ((0.5, 0.0), (3.0, 12.0), (40.0, 25.0)):
+        t = reach_time_s(gap, v)
+        assert v * t + 0.5 * MAX_ACCEL_M_S2 * t * t == pytest.approx(gap)
+
+
+def test_skipped_obstacle_queries_miss_no_collision():
+    """The monitor skips mesh queries while a drone cannot reach anything; a drone flown at
+    full speed into a house is still caught at the same check as by a monitor that queries
+    every time, with far fewer queries."""
+    from sim_bridge.events import EventMonitor
+
+    def fly(always_query: bool):
+        sc = _scenario(box=[{"category": "house", "north_m": 60.0, "east_m": 0.0,
+                             "size_x_m": 8.0, "size_y_m": 10.0, "height_m": 10.0}],
+                       learner={"start": [0.0, 0.0, 4.0]})
+        ss = ScenarioSim(sc)
+        mon = EventMonitor(ss.world)
+        cmd = ss.learner.autopilot.commander
+        sp = PositionTarget.velocity_ned(20.0, 0.0, 0.0, yaw=0.0)
+        cmd.set_position_target(sp, ss.time_s)
+        assert cmd.set_mode(NavState.OFFBOARD, ss.time_s).accepted
+        for i in range(250 * 12):
+            if i % 5 == 0:
+                cmd.set_position_target(sp, ss.time_s)
+                if always_query:
+                    mon._safe_until.clear()
+                events = mon.check(ss.sim.vehicles, ss.learner, None, 0.5, ss.time_s)
+                if events:
+                    return events[0], mon.queries
+            ss.step()
+        raise AssertionError("no collision")
+
+    ref, ref_queries = fly(True)
+    skip, skip_queries = fly(False)
+    assert ref.category == skip.category == "house"
+    assert skip.time_s == ref.time_s and skip.position_ned == ref.position_ned
+    assert skip_queries < ref_queries / 2
