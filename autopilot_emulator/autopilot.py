@@ -10,9 +10,9 @@ attitude step is the costliest part of the inner loop. Nothing here knows JSBSim
 any object with the ``VehicleIO`` methods.
 
 The inner loop (attitude, rate, mixer) runs in one of two backends with bit-identical results:
-``compiled`` (``inner_loop.c`` through ctypes, ~10x cheaper) or ``python`` (the reference
-classes in control.py and mixer.py). ``inner_loop="auto"`` takes the compiled one where a C
-compiler works and otherwise warns once and runs Python; the environment variable
+``compiled`` (``inner_loop.c``, a CPython extension built on first use) or ``python`` (the
+reference classes in control.py and mixer.py). ``inner_loop="auto"`` takes the compiled one
+where a C compiler works and otherwise warns once and runs Python; the environment variable
 ``COUNTERDRONE_INNER_LOOP`` (``compiled`` / ``python``) overrides ``auto``.
 """
 
@@ -97,8 +97,9 @@ class Autopilot:
         self._fixed_esc: float | None = 0.0
         self.inner_loop = _choose_inner_loop(inner_loop)
         """The backend in use: ``compiled`` or ``python``."""
-        self._c = (compiled.CompiledInnerLoop(self.params, self.physics_dt)
+        self._c = (compiled.new_loop(self.params, self.physics_dt, self._att_div)
                    if self.inner_loop == "compiled" else None)
+        """The compiled loop (``_inner_loop.Loop``), None on the Python backend."""
 
     def _on_param(self, name: str, value: float) -> None:
         self.pos_ctrl.configure(self.params)
@@ -106,18 +107,18 @@ class Autopilot:
         self.rate_ctrl.configure(self.params)
         self.mixer.set_thrust_model(self.params["THR_MDL_FAC"])
         if self._c is not None:
-            self._c.configure(self.params)
+            self._c.configure(compiled.gains(self.params, self.physics_dt))
 
     @property
     def mixer_faults(self) -> int:
         """Mixes refused for a NaN input (motors stopped), either backend."""
-        return self._c.faults if self._c is not None else self.mixer.faults
+        return self._c.faults if self._c is not None else self.mixer.faults  # type: ignore[no-any-return]
 
     @property
     def motor_thrusts(self) -> tuple[float, float, float, float]:
         """Normalised motor thrusts of the last mix."""
         if self._c is not None:
-            return tuple(self._c.state.thrusts)  # type: ignore[return-value]
+            return self._c.thrusts  # type: ignore[no-any-return]
         return self.mixer.thrusts
 
     def step(self, io: VehicleIO) -> None:
@@ -133,14 +134,10 @@ class Autopilot:
         c = self._c
         if c is not None:
             if tick % self._att_div == 0:
-                phi, theta, psi = io.read_euler()
-                rp, rq, rr = io.read_rates()
-                c.step_attitude_rate(c.ref, phi, theta, psi, rp, rq, rr)
+                e = c.step_attitude_rate(*io.read_euler(), *io.read_rates())
             else:
-                rp, rq, rr = io.read_rates()
-                c.step_rate(c.ref, rp, rq, rr)
-            e = c.state.esc
-            io.set_motor_commands(e[0], e[1], e[2], e[3])
+                e = c.step_rate(*io.read_rates())
+            io.set_motor_commands(*e)
             return
         if tick % self._att_div == 0:
             phi, theta, psi = io.read_euler()
@@ -151,6 +148,21 @@ class Autopilot:
         self.torque = tq = self.rate_ctrl.update(
             io.read_rates(), rsp, mixer.sat_pos, mixer.sat_neg, self.commander.landed)
         io.set_motor_commands(*mixer.mix(self.thrust, tq[0], tq[1], tq[2]))
+
+    def begin_frames(self, io: VehicleIO) -> None:
+        """The part of ``step`` before the inner loop (the outer step, when due), for a caller
+        that runs the inner loop of the coming frames itself (``LockstepSim.advance``) and then
+        calls ``end_frames``."""
+        if self._tick % self._div == 0:
+            self._outer(io)
+
+    def end_frames(self, frames: int) -> None:
+        self._tick += frames
+
+    @property
+    def frames_to_outer(self) -> int:
+        """Frames from now up to (not including) the next outer step after this one."""
+        return self._div - self._tick % self._div
 
     def _outer(self, io: VehicleIO) -> None:
         """Position-rate step: health, commander, position/velocity control."""
@@ -172,7 +184,6 @@ class Autopilot:
             self.thrust = cmd.thrust_sp = 0.0
             if self._c is not None:
                 self._c.reset_rate()
-                self._c.state.thrust = 0.0
             return
         self._fixed_esc = None
         yaw_sp = yaw if math.isnan(sp.yaw) else sp.yaw
@@ -187,12 +198,13 @@ class Autopilot:
         cmd.thrust_sp = self.thrust
         c = self._c
         if c is not None:
-            st = c.state
             qs = self.q_sp
-            st.q_sp[0], st.q_sp[1], st.q_sp[2], st.q_sp[3] = qs[0], qs[1], qs[2], qs[3]
-            st.thrust = self.thrust
-            st.yawspeed = self.yawspeed
-            st.landed = cmd.landed
+            c.set_setpoint(qs[0], qs[1], qs[2], qs[3], self.thrust, self.yawspeed, cmd.landed)
+
+    @property
+    def fixed_esc(self) -> float | None:
+        """The ESC command every motor gets while off or idle; None while controlled."""
+        return self._fixed_esc
 
 
 def _choose_inner_loop(choice: str) -> str:

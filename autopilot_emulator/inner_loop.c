@@ -3,12 +3,22 @@
  * A line-for-line port of AttitudeController.update, RateController.update and
  * QuadXMixer.mix (control.py, mixer.py), with the same floating-point operations in the same
  * order, so that both give the same commands to the last bit (tests/test_inner_loop.py flies
- * both). The Python classes stay the reference and the fallback where no C compiler exists;
- * autopilot_emulator/compiled.py builds and binds this file.
+ * both). The Python classes stay the reference and the fallback where no C compiler or no
+ * Python headers exist; autopilot_emulator/compiled.py builds and imports this file as the
+ * extension module autopilot_emulator._inner_loop.
+ *
+ * Besides one step at a time (step_rate, step_attitude_rate), ``advance`` runs whole frames for
+ * a set of vehicles: each vehicle's loop reads its FDM state through the bound getters, writes
+ * its four ESC commands through the bound setters, and then every FDM runs one frame (JSBSim's
+ * own run method, called from here). Between two position-loop ticks nothing else happens in a
+ * frame, so LockstepSim hands such stretches to ``advance`` and saves the Python interpreter's
+ * work per frame.
  *
  * Build flags keep the arithmetic IEEE: no -ffast-math, no contraction into FMA.
  */
 
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
 #include <math.h>
 
 typedef struct {
@@ -29,9 +39,7 @@ typedef struct {
     long faults;
 } InnerLoop;
 
-int cd_inner_loop_size(void) { return (int)sizeof(InnerLoop); }
-
-void cd_rate_reset(InnerLoop *s) {
+static void rate_reset(InnerLoop *s) {
     for (int i = 0; i < 3; i++) {
         s->integral[i] = 0.0;
         s->accel[i] = 0.0;
@@ -228,16 +236,335 @@ static void mix(InnerLoop *s) {
     }
 }
 
-/* One physics step of the inner loop; the ESC commands land in s->esc. */
-void cd_step_rate(InnerLoop *s, double p, double q, double r) {
-    rate(s, p, q, r);
-    mix(s);
+/* -- the Python type ------------------------------------------------------------------- */
+
+#define N_GET 6 /* p, q, r, phi, theta, psi */
+#define N_SET 4
+
+typedef struct {
+    PyObject_HEAD
+    InnerLoop s;
+    int att_div;
+    double fixed; /* ESC command of every motor while >= 0 (off / idle); < 0: controlled */
+    int frozen;   /* a crashed FDM: no run */
+    PyObject *get[N_GET];
+    PyObject *set[N_SET];
+    PyObject *run;
+} LoopObject;
+
+static int loop_traverse(LoopObject *self, visitproc visit, void *arg) {
+    for (int i = 0; i < N_GET; i++) Py_VISIT(self->get[i]);
+    for (int i = 0; i < N_SET; i++) Py_VISIT(self->set[i]);
+    Py_VISIT(self->run);
+    return 0;
 }
 
-/* The same, with an attitude update first (an attitude-rate tick). */
-void cd_step_attitude_rate(InnerLoop *s, double phi, double theta, double psi,
-                           double p, double q, double r) {
-    attitude(s, phi, theta, psi);
-    rate(s, p, q, r);
-    mix(s);
+static int loop_clear(LoopObject *self) {
+    for (int i = 0; i < N_GET; i++) Py_CLEAR(self->get[i]);
+    for (int i = 0; i < N_SET; i++) Py_CLEAR(self->set[i]);
+    Py_CLEAR(self->run);
+    return 0;
+}
+
+static void loop_dealloc(LoopObject *self) {
+    PyObject_GC_UnTrack(self);
+    loop_clear(self);
+    Py_TYPE(self)->tp_free((PyObject *)self);
+}
+
+static int loop_init(LoopObject *self, PyObject *args, PyObject *kwds) {
+    double dt;
+    int att_div;
+    static char *kwlist[] = {"dt", "att_div", NULL};
+    if (!PyArg_ParseTupleAndKeywords(args, kwds, "di", kwlist, &dt, &att_div)) return -1;
+    if (!(dt > 0.0) || att_div < 1) {
+        PyErr_SetString(PyExc_ValueError, "dt must be > 0 and att_div >= 1");
+        return -1;
+    }
+    memset(&self->s, 0, sizeof(InnerLoop));
+    self->s.rate_dt = dt;
+    self->s.q_sp[0] = 1.0;
+    self->att_div = att_div;
+    self->fixed = 0.0;
+    self->frozen = 0;
+    return 0;
+}
+
+static PyObject *esc_tuple(const InnerLoop *s) {
+    return Py_BuildValue("(dddd)", s->esc[0], s->esc[1], s->esc[2], s->esc[3]);
+}
+
+static PyObject *loop_configure(LoopObject *self, PyObject *args) {
+    double v[25];
+    if (!PyArg_ParseTuple(args, "(ddddddddddddddddddddddddd)", &v[0], &v[1], &v[2], &v[3],
+                          &v[4], &v[5], &v[6], &v[7], &v[8], &v[9], &v[10], &v[11], &v[12],
+                          &v[13], &v[14], &v[15], &v[16], &v[17], &v[18], &v[19], &v[20],
+                          &v[21], &v[22], &v[23], &v[24]))
+        return NULL;
+    InnerLoop *s = &self->s;
+    for (int i = 0; i < 3; i++) {
+        s->rate_kp[i] = v[i];
+        s->rate_ki[i] = v[3 + i];
+        s->rate_kd[i] = v[6 + i];
+        s->rate_int_lim[i] = v[9 + i];
+        s->att_kp[i] = v[13 + i];
+        s->att_rate_lim[i] = v[17 + i];
+    }
+    s->rate_alpha = v[12];
+    s->att_yaw_w = v[16];
+    s->mdl_f = v[20];
+    s->mdl_a = v[21];
+    s->mdl_a2 = v[22];
+    s->mdl_4f = v[23];
+    s->mdl_inv2f = v[24];
+    Py_RETURN_NONE;
+}
+
+static PyObject *loop_set_setpoint(LoopObject *self, PyObject *const *args, Py_ssize_t n) {
+    if (n != 7) {
+        PyErr_SetString(PyExc_TypeError, "set_setpoint(qw, qx, qy, qz, thrust, yawspeed, landed)");
+        return NULL;
+    }
+    double v[6];
+    for (int i = 0; i < 6; i++) {
+        v[i] = PyFloat_AsDouble(args[i]);
+        if (v[i] == -1.0 && PyErr_Occurred()) return NULL;
+    }
+    int landed = PyObject_IsTrue(args[6]);
+    if (landed < 0) return NULL;
+    for (int i = 0; i < 4; i++) self->s.q_sp[i] = v[i];
+    self->s.thrust = v[4];
+    self->s.yawspeed = v[5];
+    self->s.landed = landed;
+    Py_RETURN_NONE;
+}
+
+static PyObject *loop_set_mode(LoopObject *self, PyObject *args) {
+    double fixed;
+    int frozen;
+    if (!PyArg_ParseTuple(args, "dp", &fixed, &frozen)) return NULL;
+    self->fixed = fixed;
+    self->frozen = frozen;
+    Py_RETURN_NONE;
+}
+
+static PyObject *loop_reset_rate(LoopObject *self, PyObject *unused) {
+    rate_reset(&self->s);
+    Py_RETURN_NONE;
+}
+
+static int doubles(PyObject *const *args, Py_ssize_t n, Py_ssize_t want, double *out) {
+    if (n != want) {
+        PyErr_Format(PyExc_TypeError, "expected %zd floats, got %zd", want, n);
+        return -1;
+    }
+    for (Py_ssize_t i = 0; i < n; i++) {
+        out[i] = PyFloat_AsDouble(args[i]);
+        if (out[i] == -1.0 && PyErr_Occurred()) return -1;
+    }
+    return 0;
+}
+
+static PyObject *loop_step_rate(LoopObject *self, PyObject *const *args, Py_ssize_t n) {
+    double v[3];
+    if (doubles(args, n, 3, v) < 0) return NULL;
+    rate(&self->s, v[0], v[1], v[2]);
+    mix(&self->s);
+    return esc_tuple(&self->s);
+}
+
+static PyObject *loop_step_attitude_rate(LoopObject *self, PyObject *const *args,
+                                         Py_ssize_t n) {
+    double v[6];
+    if (doubles(args, n, 6, v) < 0) return NULL;
+    attitude(&self->s, v[0], v[1], v[2]);
+    rate(&self->s, v[3], v[4], v[5]);
+    mix(&self->s);
+    return esc_tuple(&self->s);
+}
+
+static PyObject *loop_bind(LoopObject *self, PyObject *args) {
+    PyObject *getters, *setters, *run;
+    if (!PyArg_ParseTuple(args, "O!O!O", &PyTuple_Type, &getters, &PyTuple_Type, &setters,
+                          &run))
+        return NULL;
+    if (PyTuple_GET_SIZE(getters) != N_GET || PyTuple_GET_SIZE(setters) != N_SET) {
+        PyErr_SetString(PyExc_ValueError,
+                        "bind(getters: (p, q, r, phi, theta, psi), setters: 4 ESC, run)");
+        return NULL;
+    }
+    loop_clear(self);
+    for (int i = 0; i < N_GET; i++) {
+        self->get[i] = PyTuple_GET_ITEM(getters, i);
+        Py_INCREF(self->get[i]);
+    }
+    for (int i = 0; i < N_SET; i++) {
+        self->set[i] = PyTuple_GET_ITEM(setters, i);
+        Py_INCREF(self->set[i]);
+    }
+    self->run = run;
+    Py_INCREF(run);
+    Py_RETURN_NONE;
+}
+
+static PyObject *dtuple(const double *v, int n) {
+    PyObject *t = PyTuple_New(n);
+    if (t == NULL) return NULL;
+    for (int i = 0; i < n; i++) {
+        PyObject *f = PyFloat_FromDouble(v[i]);
+        if (f == NULL) {
+            Py_DECREF(t);
+            return NULL;
+        }
+        PyTuple_SET_ITEM(t, i, f);
+    }
+    return t;
+}
+
+static PyObject *btuple(const int *v) {
+    return Py_BuildValue("(OOO)", v[0] ? Py_True : Py_False, v[1] ? Py_True : Py_False,
+                         v[2] ? Py_True : Py_False);
+}
+
+static PyObject *loop_state(LoopObject *self, PyObject *unused) {
+    InnerLoop *s = &self->s;
+    return Py_BuildValue(
+        "{sNsNsNsNsNsNsNsNsNsNsdsdsOsl}", "esc", dtuple(s->esc, 4), "thrusts",
+        dtuple(s->thrusts, 4), "torque", dtuple(s->torque, 3), "rates_sp", dtuple(s->rates_sp, 3),
+        "integral", dtuple(s->integral, 3), "accel", dtuple(s->accel, 3), "q_sp",
+        dtuple(s->q_sp, 4), "rate_kp", dtuple(s->rate_kp, 3), "sat_pos", btuple(s->sat_pos),
+        "sat_neg", btuple(s->sat_neg), "thrust", s->thrust, "mdl_inv2f", s->mdl_inv2f,
+        "landed", s->landed ? Py_True : Py_False, "faults", s->faults);
+}
+
+static PyObject *loop_get_esc(LoopObject *self, void *closure) { return esc_tuple(&self->s); }
+static PyObject *loop_get_faults(LoopObject *self, void *closure) {
+    return PyLong_FromLong(self->s.faults);
+}
+static PyObject *loop_get_thrusts(LoopObject *self, void *closure) {
+    return dtuple(self->s.thrusts, 4);
+}
+
+static PyMethodDef loop_methods[] = {
+    {"configure", (PyCFunction)loop_configure, METH_VARARGS,
+     "configure(gains): rate kp[3] ki[3] kd[3] int_lim[3] alpha, attitude kp[3] yaw_w "
+     "rate_lim[3], thrust model f a a2 4f inv2f (25 floats)"},
+    {"set_setpoint", (PyCFunction)(void (*)(void))loop_set_setpoint, METH_FASTCALL,
+     "set_setpoint(qw, qx, qy, qz, thrust, yawspeed, landed) from the outer loop"},
+    {"set_mode", (PyCFunction)loop_set_mode, METH_VARARGS,
+     "set_mode(fixed, frozen): fixed ESC command (< 0: controlled); frozen: skip run()"},
+    {"reset_rate", (PyCFunction)loop_reset_rate, METH_NOARGS, "zero the rate-loop state"},
+    {"step_rate", (PyCFunction)(void (*)(void))loop_step_rate, METH_FASTCALL,
+     "step_rate(p, q, r) -> ESC commands"},
+    {"step_attitude_rate", (PyCFunction)(void (*)(void))loop_step_attitude_rate,
+     METH_FASTCALL, "step_attitude_rate(phi, theta, psi, p, q, r) -> ESC commands"},
+    {"bind", (PyCFunction)loop_bind, METH_VARARGS,
+     "bind(getters, setters, run): the FDM accessors advance() uses"},
+    {"state", (PyCFunction)loop_state, METH_NOARGS, "the loop's internals as a dict"},
+    {NULL, NULL, 0, NULL},
+};
+
+static PyGetSetDef loop_getset[] = {
+    {"esc", (getter)loop_get_esc, NULL, "ESC commands of the last step", NULL},
+    {"faults", (getter)loop_get_faults, NULL, "mixes refused for a NaN input", NULL},
+    {"thrusts", (getter)loop_get_thrusts, NULL, "motor thrusts of the last mix", NULL},
+    {NULL, NULL, NULL, NULL, NULL},
+};
+
+static PyTypeObject LoopType = {
+    PyVarObject_HEAD_INIT(NULL, 0).tp_name = "autopilot_emulator._inner_loop.Loop",
+    .tp_basicsize = sizeof(LoopObject),
+    .tp_flags = Py_TPFLAGS_DEFAULT | Py_TPFLAGS_HAVE_GC,
+    .tp_doc = "Loop(dt, att_div): attitude + rate + mixer state of one autopilot",
+    .tp_new = PyType_GenericNew,
+    .tp_init = (initproc)loop_init,
+    .tp_dealloc = (destructor)loop_dealloc,
+    .tp_traverse = (traverseproc)loop_traverse,
+    .tp_clear = (inquiry)loop_clear,
+    .tp_methods = loop_methods,
+    .tp_getset = loop_getset,
+};
+
+static int read_double(PyObject *getter, double *out) {
+    PyObject *v = PyObject_CallNoArgs(getter);
+    if (v == NULL) return -1;
+    *out = PyFloat_AsDouble(v);
+    Py_DECREF(v);
+    return (*out == -1.0 && PyErr_Occurred()) ? -1 : 0;
+}
+
+/* advance(loops, frames, tick0): ``frames`` frames of every vehicle, ticks tick0.. */
+static PyObject *advance(PyObject *module, PyObject *args) {
+    PyObject *loops;
+    long frames, tick0;
+    if (!PyArg_ParseTuple(args, "O!ll", &PyTuple_Type, &loops, &frames, &tick0)) return NULL;
+    Py_ssize_t n = PyTuple_GET_SIZE(loops);
+    for (Py_ssize_t k = 0; k < n; k++) {
+        PyObject *o = PyTuple_GET_ITEM(loops, k);
+        if (!PyObject_TypeCheck(o, &LoopType) || ((LoopObject *)o)->run == NULL) {
+            PyErr_SetString(PyExc_TypeError, "advance() needs bound Loop objects");
+            return NULL;
+        }
+    }
+    for (long f = 0; f < frames; f++) {
+        long tick = tick0 + f;
+        for (Py_ssize_t k = 0; k < n; k++) {
+            LoopObject *L = (LoopObject *)PyTuple_GET_ITEM(loops, k);
+            InnerLoop *s = &L->s;
+            double u[4];
+            if (L->fixed >= 0.0) {
+                for (int i = 0; i < 4; i++) u[i] = L->fixed;
+            } else {
+                double v[N_GET];
+                int att = tick % L->att_div == 0;
+                for (int i = 0; i < (att ? 6 : 3); i++)
+                    if (read_double(L->get[i], &v[i]) < 0) return NULL;
+                if (att) attitude(s, v[3], v[4], v[5]);
+                rate(s, v[0], v[1], v[2]);
+                mix(s);
+                for (int i = 0; i < 4; i++) u[i] = s->esc[i];
+            }
+            if (L->frozen) continue;
+            for (int i = 0; i < 4; i++) {
+                PyObject *x = PyFloat_FromDouble(u[i]);
+                if (x == NULL) return NULL;
+                PyObject *r = PyObject_CallOneArg(L->set[i], x);
+                Py_DECREF(x);
+                if (r == NULL) return NULL;
+                Py_DECREF(r);
+            }
+        }
+        for (Py_ssize_t k = 0; k < n; k++) {
+            LoopObject *L = (LoopObject *)PyTuple_GET_ITEM(loops, k);
+            if (L->frozen) continue;
+            PyObject *r = PyObject_CallNoArgs(L->run);
+            if (r == NULL) return NULL;
+            Py_DECREF(r);
+        }
+    }
+    Py_RETURN_NONE;
+}
+
+static PyMethodDef module_methods[] = {
+    {"advance", advance, METH_VARARGS,
+     "advance(loops, frames, tick0): run whole frames of every bound loop and its FDM"},
+    {NULL, NULL, 0, NULL},
+};
+
+static struct PyModuleDef module_def = {
+    PyModuleDef_HEAD_INIT, "_inner_loop", "The autopilot's inner loop, compiled.", -1,
+    module_methods,
+};
+
+PyMODINIT_FUNC PyInit__inner_loop(void) {
+    if (PyType_Ready(&LoopType) < 0) return NULL;
+    PyObject *m = PyModule_Create(&module_def);
+    if (m == NULL) return NULL;
+    Py_INCREF(&LoopType);
+    if (PyModule_AddObject(m, "Loop", (PyObject *)&LoopType) < 0) {
+        Py_DECREF(&LoopType);
+        Py_DECREF(m);
+        return NULL;
+    }
+    return m;
 }

@@ -126,7 +126,7 @@ class SimLoop:
         sim = self.sim
         eps = self.endpoints
         every = self.poll_every
-        sim_step = self.stepper.step
+        advance = self.stepper.advance
         dt = sim.dt
         end = sim.steps + n
         while sim.steps < end:
@@ -140,15 +140,13 @@ class SimLoop:
                 if now >= ep.next_telemetry_s:
                     ep.send_telemetry(now)
                 t_next = min(t_next, ep.next_telemetry_s)
-            sim_step()
             # Up to (not into) the next step at which step() would do anything: the next
             # poll, or one step before the next stream is due (stopping early only costs a
             # check there).
             stop = min(end, steps - steps % every + every)
             if t_next < math.inf:
                 stop = min(stop, int(t_next / dt) - 1)
-            while sim.steps < stop:
-                sim_step()
+            advance(max(stop - steps, 1))
 
     def close(self) -> None:
         for ep in self.endpoints:

@@ -4,6 +4,10 @@ Each vehicle is a JSBSim F450 with its own autopilot. ``LockstepSim.step()`` adv
 vehicle by one physics step: each autopilot writes its ESC commands from the state at the start
 of the step, then each FDM integrates. No wall clock is read anywhere: same configuration, same
 seed and same commands give the same trajectory, bit for bit.
+
+``advance(n)`` is ``n`` calls of ``step()`` with the same result to the bit, faster: with the
+compiled inner loop, the outer steps run in Python at their ticks and every stretch of frames
+between them runs in C (inner loops, ESC writes, JSBSim) in one call.
 """
 
 from __future__ import annotations
@@ -11,6 +15,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 
+from autopilot_emulator import compiled
 from autopilot_emulator.autopilot import Autopilot
 from autopilot_emulator.commander import VehicleEstimate
 from autopilot_emulator.params import Parameters
@@ -44,6 +49,8 @@ class LockstepSim:
         """Seed of this simulation; random sources (traffic, turbulence) derive from it."""
         self.vehicles: list[Vehicle] = []
         self.steps = 0
+        self._loops: tuple | None = None  # type: ignore[type-arg]
+        self._fast: bool | None = None
 
     @property
     def time_s(self) -> float:
@@ -84,13 +91,59 @@ class LockstepSim:
             v.airframe.step()
         self.steps += 1
 
+    def _bind(self) -> bool:
+        """Whether ``advance`` can run frames in C: every autopilot on the compiled loop."""
+        if self._fast is None:
+            loops = [v.autopilot._c for v in self.vehicles]
+            self._fast = bool(loops) and all(c is not None for c in loops)
+            if self._fast:
+                for v in self.vehicles:
+                    af = v.airframe
+                    v.autopilot._c.bind(  # type: ignore[union-attr]
+                        (af._get_p, af._get_q, af._get_r, af._get_phi, af._get_theta,
+                         af._get_psi), tuple(af._esc), af._run)
+                self._loops = tuple(loops)
+        return self._fast
+
+    def advance(self, n: int) -> None:
+        """Advance ``n`` physics steps: exactly ``n`` calls of ``step()``."""
+        if not self._bind():
+            for _ in range(n):
+                self.step()
+            return
+        vehicles = self.vehicles
+        loops = self._loops
+        c_advance = compiled.load().advance  # type: ignore[union-attr]
+        while n > 0:
+            k = n
+            for v in vehicles:
+                ap = v.autopilot
+                af = v.airframe
+                ap.begin_frames(af)
+                k = min(k, ap.frames_to_outer)
+                fixed = ap.fixed_esc
+                ap._c.set_mode(-1.0 if fixed is None else fixed,  # type: ignore[union-attr]
+                               af.crashed is not None)
+            c_advance(loops, k, self.steps)
+            for v in vehicles:
+                ap = v.autopilot
+                af = v.airframe
+                ap.end_frames(k)
+                fixed = ap.fixed_esc
+                af.motor_commands = (ap._c.esc if fixed is None  # type: ignore[union-attr]
+                                     else (fixed, fixed, fixed, fixed))
+                if af.crashed is None:
+                    af.steps += k
+                    af.time_s = af.steps * af.dt
+            self.steps += k
+            n -= k
+
     def run(self, seconds: float, every_step: Callable[[], None] | None = None) -> None:
         """Advance by ``seconds`` of simulated time (rounded to whole physics steps)."""
         n = int(round(seconds * self.physics_hz))
         step = self.step
         if every_step is None:
-            for _ in range(n):
-                step()
+            self.advance(n)
         else:
             for _ in range(n):
                 every_step()

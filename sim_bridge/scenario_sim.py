@@ -77,9 +77,27 @@ class ScenarioSim:
             pilot.update(now)
         self.sim.step()
 
+    def advance(self, n: int) -> None:
+        """``n`` calls of ``step()``, to the bit: the physics runs in ``LockstepSim.advance``
+        stretches between the steps at which a traffic pilot acts."""
+        sim = self.sim
+        dt = sim.dt
+        traffic = self.traffic
+        while n > 0:
+            now = sim.time_s
+            for pilot in traffic:
+                pilot.update(now)
+            k = n
+            if traffic:
+                steps = sim.steps
+                k = 1
+                while k < n and not any(p.due((steps + k) * dt) for p in traffic):
+                    k += 1
+            sim.advance(k)
+            n -= k
+
     def run(self, seconds: float) -> None:
-        for _ in range(int(round(seconds * self.sim.physics_hz))):
-            self.step()
+        self.advance(int(round(seconds * self.sim.physics_hz)))
 
     def events(self) -> list[Event]:
         return self.monitor.check(self.sim.vehicles, self.learner, self.target,

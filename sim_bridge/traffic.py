@@ -48,6 +48,10 @@ class TrafficPilot:
         self._waypoint = 1
         self.setpoints_sent = 0
 
+    def due(self, now: float) -> bool:
+        """Whether ``update(now)`` would act (stream a setpoint); False: it returns at once."""
+        return now + 1e-9 >= self._next_setpoint
+
     def update(self, now: float) -> None:
         """Call every physics step (or more often than TRAFFIC_SETPOINT_PERIOD_S)."""
         if now + 1e-9 < self._next_setpoint:

@@ -23,7 +23,10 @@ needs_compiler = pytest.mark.skipif(not compiled.available(),
                                            f"{compiled.unavailable_reason()}")
 
 
-def _record(inner_loop: str) -> tuple[list[tuple[float, ...]], Flight]:
+def _record(inner_loop: str, every_step: bool = True
+            ) -> tuple[list[tuple[float, ...]], Flight]:
+    """The mission's trace: the state after every physics step, or (``every_step`` False:
+    flown through ``LockstepSim.advance``) after every stretch of the script."""
     f = Flight(inner_loop=inner_loop)
     assert f.v.autopilot.inner_loop == inner_loop
     trace: list[tuple[float, ...]] = []
@@ -34,7 +37,11 @@ def _record(inner_loop: str) -> tuple[list[tuple[float, ...]], Flight]:
                       *af.read_position_velocity()))
 
     def run(seconds: float) -> None:
-        f.sim.run(seconds, every_step=log)
+        if every_step:
+            f.sim.run(seconds, every_step=log)
+        else:
+            f.sim.run(seconds)
+            log()
 
     f.takeoff(8.0)
     for _ in range(3):  # the OFFBOARD stream must be alive before the switch
@@ -83,13 +90,25 @@ def test_compiled_inner_loop_is_bit_identical_to_the_python_reference() -> None:
 
 
 @needs_compiler
+def test_advance_in_c_is_bit_identical_to_stepping_in_python() -> None:
+    """LockstepSim.advance (stretches of frames run in C between outer steps) against the
+    Python reference stepped one frame at a time."""
+    python, _ = _record("python", every_step=False)
+    fast, fc = _record("compiled", every_step=False)
+    assert len(python) == len(fast) > 200
+    for k, (a, b) in enumerate(zip(python, fast, strict=True)):
+        assert a == b, f"segment {k}: {a} != {b}"
+    assert fc.v.airframe.steps == fc.sim.steps > 5000
+
+
+@needs_compiler
 def test_parameter_change_reaches_the_compiled_gains() -> None:
     ap = Autopilot(inner_loop="compiled")
     assert ap._c is not None
     ap.params.set("MC_ROLLRATE_P", 0.31)
-    assert ap._c.state.rate_kp[0] == 0.31
+    assert ap._c.state()["rate_kp"][0] == 0.31
     ap.params.set("THR_MDL_FAC", 0.0)
-    assert ap._c.state.mdl_inv2f == 0.0
+    assert ap._c.state()["mdl_inv2f"] == 0.0
 
 
 @needs_compiler
@@ -97,9 +116,8 @@ def test_nan_torque_stops_the_motors_and_counts_a_fault() -> None:
     ap = Autopilot(inner_loop="compiled")
     c = ap._c
     assert c is not None
-    c.state.thrust = 0.5
-    c.step_rate(c.ref, math.nan, 0.0, 0.0)
-    assert list(c.state.esc) == [0.0] * 4
+    c.set_setpoint(1.0, 0.0, 0.0, 0.0, 0.5, 0.0, False)
+    assert c.step_rate(math.nan, 0.0, 0.0) == (0.0, 0.0, 0.0, 0.0)
     assert ap.mixer_faults == 1
 
 
@@ -123,7 +141,7 @@ def test_without_a_compiler_auto_falls_back_with_a_warning(
     monkeypatch.delenv("COUNTERDRONE_INNER_LOOP", raising=False)
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
     monkeypatch.setenv("CC", "no-such-compiler-counterdrone")
-    monkeypatch.setattr(compiled, "_lib", None)
+    monkeypatch.setattr(compiled, "_module", None)
     monkeypatch.setattr(compiled, "_error", None)
     monkeypatch.setattr(autopilot_module, "_warned_fallback", False)
     with warnings.catch_warnings(record=True) as caught:
@@ -140,7 +158,7 @@ def test_a_compile_error_is_reported(monkeypatch: pytest.MonkeyPatch, tmp_path) 
     bad.write_text("this is not C;\n")
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
     monkeypatch.setattr(compiled, "SOURCE", str(bad))
-    monkeypatch.setattr(compiled, "_lib", None)
+    monkeypatch.setattr(compiled, "_module", None)
     monkeypatch.setattr(compiled, "_error", None)
     if compiled._compiler() is None:
         pytest.skip("no C compiler")

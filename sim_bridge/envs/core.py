@@ -200,7 +200,8 @@ class MavlinkPilotEnv(gym.Env):  # type: ignore[type-arg]
         ep = self.endpoint
         client = self.client
         out = StepOutcome()
-        for i in range(n):
+        i = 0
+        while i < n:
             now = sim.time_s
             if i % every_sp == 0:
                 client.setpoint(sp, int(now * 1000))
@@ -209,13 +210,14 @@ class MavlinkPilotEnv(gym.Env):  # type: ignore[type-arg]
                 ep.poll(now)
                 if now >= ep.next_telemetry_s:
                     ep.send_telemetry(now)
-                for pilot in ss.traffic:
-                    pilot.update(now)
-            elif ss.traffic:
-                for pilot in ss.traffic:
-                    pilot.update(now)
-            sim.step()
-            if check_events and (i + 1) % EVENT_CHECK_STEPS == 0:
+            # Up to the next step with anything to do here (ScenarioSim.advance runs the
+            # traffic pilots at their own steps, exactly as step() would).
+            j = min(n, i - i % every_sp + every_sp, i - i % poll_every + poll_every)
+            if check_events:
+                j = min(j, i - i % EVENT_CHECK_STEPS + EVENT_CHECK_STEPS)
+            ss.advance(j - i)
+            i = j
+            if check_events and i % EVENT_CHECK_STEPS == 0:
                 out = self._classify(ss.events())
                 if out.outcome is not None:
                     break
