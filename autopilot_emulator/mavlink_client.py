@@ -8,6 +8,7 @@ from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink
 
+from autopilot_emulator import wire
 from autopilot_emulator.mavlink_endpoint import COMPID, Transport
 from autopilot_emulator.messages import PositionTarget
 
@@ -33,7 +34,7 @@ class MavClient:
         self.transport.write(buf)
 
     def send(self, msg: Any, mavlink1: bool = False) -> None:
-        self.codec.send(msg, force_mavlink1=mavlink1)
+        wire.send(self.codec, msg, force_mavlink1=mavlink1)
 
     def command(self, command: int, *params: float, target_system: int | None = None) -> None:
         p = [float(x) for x in params] + [0.0] * (7 - len(params))
@@ -67,7 +68,7 @@ class MavClient:
             data = self.transport.read()
             if not data:
                 break
-            msgs = self.codec.parse_buffer(data)
+            msgs = wire.parse_buffer(self.codec, data)
             if msgs:
                 out.extend(m for m in msgs if m.get_type() != "BAD_DATA")
         self.received.extend(out)

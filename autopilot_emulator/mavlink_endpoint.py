@@ -26,6 +26,7 @@ from typing import Any, Protocol
 
 from pymavlink.dialects.v20 import common as mavlink
 
+from autopilot_emulator import wire
 from autopilot_emulator.autopilot import Autopilot
 from autopilot_emulator.commander import Commander
 from autopilot_emulator.messages import (
@@ -462,7 +463,7 @@ class Endpoint:
     def _receive(self, link: Link, data: bytes, now: float) -> int:
         codec = link.codec
         try:
-            msgs = codec.parse_buffer(data)
+            msgs = wire.parse_buffer(codec, data)
         except Exception as exc:  # noqa: BLE001 - a parser bug must not stop the vehicle
             self.rejected.add("parser_error")
             link.reset_parser()
@@ -559,7 +560,7 @@ class Endpoint:
         self.acks[name] = self.acks.get(name, 0) + 1
         if res.result in (DENIED, UNSUPPORTED):  # bad or unknown input, not a busy vehicle
             self.rejected.add("bad_command")
-        link.codec.send(link.codec.command_ack_encode(
+        wire.send(link.codec, link.codec.command_ack_encode(
             cmd.command, res.result, 0, 0, cmd.source_system, cmd.source_component))
         link.stats.sent += 1
 
@@ -713,7 +714,7 @@ class Endpoint:
 
     # -- output ---------------------------------------------------------------------------------
     def _send(self, link: Link, msg: Any) -> None:
-        link.codec.send(msg)
+        wire.send(link.codec, msg)
         link.stats.sent += 1
 
     def _say(self, severity: int, text: str) -> None:

@@ -25,7 +25,9 @@ BENCH_ENVS = {
 }
 
 PARTS = {
-    "physics": ("airframe.py", "jsbsim", "_jsbsim"),
+    # The compiled inner loop runs inside the same C call as JSBSim (_inner_loop.advance):
+    # "physics" includes it; ``inner_loop_us_per_frame`` measures it apart.
+    "physics": ("airframe.py", "jsbsim", "_jsbsim", "_inner_loop"),
     "autopilot": ("autopilot.py", "control.py", "mixer.py", "commander.py", "lockstep.py",
                   "frames.py"),
     "mavlink": ("mavlink_endpoint.py", "mavlink_client.py", "pymavlink", "mavlink.py",
@@ -68,6 +70,27 @@ def _fdm_only_steps_per_s(drones: int, env_steps: int, physics_hz: float = 250.0
     return env_steps / (time.perf_counter() - t)
 
 
+def _inner_loop_cost(frames: int = 2500) -> dict[str, float]:
+    """Microseconds per vehicle-frame: a hovering F450 flown by ``LockstepSim.advance`` (FDM +
+    inner loop + the outer loop at its ticks) against the same FDM run bare."""
+    from sim_bridge.lockstep import LockstepSim
+
+    sim = LockstepSim()
+    sim.add_vehicle(AirframeConfig(start_alt_m=20.0), airborne=True)
+    sim.advance(250)
+    t = time.perf_counter()
+    sim.advance(frames)
+    flown = (time.perf_counter() - t) / frames * 1e6
+    af = F450Airframe(AirframeConfig(start_alt_m=20.0))
+    af.set_motor_commands(0.416, 0.416, 0.416, 0.416)
+    t = time.perf_counter()
+    for _ in range(frames):
+        af.step()
+    bare = (time.perf_counter() - t) / frames * 1e6
+    return {"flown_us_per_frame": flown, "fdm_only_us_per_frame": bare,
+            "inner_loop": sim.vehicles[0].autopilot.inner_loop}
+
+
 def _breakdown(env: gym.Env, steps: int) -> dict[str, float]:  # type: ignore[type-arg]
     prof = cProfile.Profile()
     prof.enable()
@@ -103,7 +126,8 @@ def _vector_steps_per_s(env_id: str, scenario: str, steps: int) -> float:
 
 def bench(steps: int = 30, vector_steps: int = 20, only: list[str] | None = None
           ) -> dict[str, Any]:
-    out: dict[str, Any] = {"envs": {}, "steps_per_measure": steps}
+    out: dict[str, Any] = {"envs": {}, "steps_per_measure": steps,
+                           "per_frame": _inner_loop_cost()}
     for name, (env_id, scenario) in BENCH_ENVS.items():
         if only and name not in only:
             continue

@@ -211,6 +211,9 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
     result = bench(args.steps, args.vector_steps, args.env)
     if not args.json:
+        pf = result["per_frame"]
+        print(f"per vehicle-frame: flown {pf['flown_us_per_frame']:.1f} us (inner loop "
+              f"{pf['inner_loop']}), FDM alone {pf['fdm_only_us_per_frame']:.1f} us")
         for name, r in result["envs"].items():
             print(f"{name:11s} {r['env_steps_per_s']:6.1f} steps/s ({r['drones']} drones), "
                   f"FDM-only ceiling {r['fdm_only_steps_per_s']:6.1f} (ratio "

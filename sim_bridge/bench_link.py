@@ -6,8 +6,10 @@ A training step is 1 s of simulated time (250 physics steps) of one hovering F45
 work: the agent encodes one SET_POSITION_TARGET_LOCAL_NED, the endpoint decodes and hands it
 to the commander; the endpoint encodes the snapshot the observation needs (HEARTBEAT,
 EXTENDED_SYS_STATE, LOCAL_POSITION_NED, ATTITUDE_QUATERNION) and the agent decodes it; and
-``SimLoop``'s schedule: a poll at every position-loop tick, a telemetry check at every
-physics step (a "quiet" link: no streams but the 1 Hz HEARTBEAT).
+the training env's schedule (``MavlinkPilotEnv._fly``): a poll and a telemetry check at every
+position-loop tick, the physics in between running without the link (a "quiet" link: no
+streams but the 1 Hz HEARTBEAT). Encoding and decoding go through ``autopilot_emulator.wire``
+as everywhere in the project.
 
 Two figures, both medians over ``reps``: ``link_overhead_ratio`` times that link work alone
 and divides it by the cost of the bare 1 s step (``LockstepSim.run(1.0)``);
@@ -64,9 +66,8 @@ def bench(reps: int = 15) -> dict[str, float]:
         ep.send_now(SNAPSHOT, now)
         if len(client.recv()) < len(SNAPSHOT):
             raise RuntimeError("snapshot incomplete")
-        for i in range(1, steps):
-            if i % poll_every == 0:
-                ep.poll(now)
+        for _ in range(poll_every, steps, poll_every):
+            ep.poll(now)
             if now >= ep.next_telemetry_s:
                 ep.send_telemetry(now)
 
