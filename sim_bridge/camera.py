@@ -183,10 +183,10 @@ class PinholeCamera:
         cfg = self.config
         h, w = cfg.height, cfg.width
         r_wc, t = self.pose(pos_ned, q)
-        dirs = self._dirs_cam @ r_wc.T.astype(np.float32)
         rays = self._rays
         rays[:, :3] = t
-        rays[:, 3:] = dirs
+        dirs = rays[:, 3:]
+        np.matmul(self._dirs_cam, r_wc.T.astype(np.float32), out=dirs)
         ans = world.scene.cast_rays(as_tensor(rays))
         depth = ans["t_hit"].numpy()
         gid = ans["geometry_ids"].numpy().astype(np.intp)
