@@ -70,7 +70,7 @@ def _fdm_only_steps_per_s(drones: int, env_steps: int, physics_hz: float = 250.0
     return env_steps / (time.perf_counter() - t)
 
 
-def _inner_loop_cost(frames: int = 2500) -> dict[str, float]:
+def _inner_loop_cost(frames: int = 2500) -> dict[str, Any]:
     """Microseconds per vehicle-frame: a hovering F450 flown by ``LockstepSim.advance`` (FDM +
     inner loop + the outer loop at its ticks) against the same FDM run bare."""
     from sim_bridge.lockstep import LockstepSim
