@@ -97,7 +97,7 @@ class Autopilot:
         self._fixed_esc: float | None = 0.0
         self.inner_loop = _choose_inner_loop(inner_loop)
         """The backend in use: ``compiled`` or ``python``."""
-        self._c = (compiled.new_loop(self.params, self.physics_dt, self._att_div)
+        self._c = (compiled.new_loop(self.physics_dt, self._att_div, self._gains())
                    if self.inner_loop == "compiled" else None)
         """The compiled loop (``_inner_loop.Loop``), None on the Python backend."""
 
@@ -107,19 +107,15 @@ class Autopilot:
         self.rate_ctrl.configure(self.params)
         self.mixer.set_thrust_model(self.params["THR_MDL_FAC"])
         if self._c is not None:
-            self._c.configure(compiled.gains(self.params, self.physics_dt))
+            self._c.configure(self._gains())
+
+    def _gains(self) -> tuple[float, ...]:
+        return compiled.gains(self.rate_ctrl, self.att_ctrl, self.mixer)
 
     @property
     def mixer_faults(self) -> int:
         """Mixes refused for a NaN input (motors stopped), either backend."""
         return self._c.faults if self._c is not None else self.mixer.faults  # type: ignore[no-any-return]
-
-    @property
-    def motor_thrusts(self) -> tuple[float, float, float, float]:
-        """Normalised motor thrusts of the last mix."""
-        if self._c is not None:
-            return self._c.thrusts  # type: ignore[no-any-return]
-        return self.mixer.thrusts
 
     def step(self, io: VehicleIO) -> None:
         """One physics-rate control step: write the ESC commands for the coming step."""

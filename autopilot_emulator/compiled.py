@@ -27,7 +27,6 @@ from types import ModuleType
 
 from autopilot_emulator.control import AttitudeController, RateController
 from autopilot_emulator.mixer import QuadXMixer
-from autopilot_emulator.params import Parameters
 from sim_bridge.cache import cache_dir
 
 SOURCE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "inner_loop.c")
@@ -102,21 +101,19 @@ def unavailable_reason() -> str | None:
     return _error
 
 
-def gains(params: Parameters, physics_dt: float) -> tuple[float, ...]:
-    """The 25 gains ``Loop.configure`` takes, converted exactly as the Python controllers do
-    (by building them: one conversion for both backends)."""
-    rc = RateController(params, physics_dt)
-    ac = AttitudeController(params)
-    mx = QuadXMixer(params["THR_MDL_FAC"])
+def gains(rc: RateController, ac: AttitudeController, mx: QuadXMixer) -> tuple[float, ...]:
+    """The 25 gains ``Loop.configure`` takes, read off the configured Python controllers: one
+    conversion from the parameters for both backends."""
     return (*rc.kp, *rc.ki, *rc.kd, *rc.int_lim, rc.alpha, *ac.kp, ac.yaw_w, *ac.rate_lim,
             mx.f, mx._a, mx._a2, mx._4f, mx._inv2f)
 
 
-def new_loop(params: Parameters, physics_dt: float, att_div: int):  # noqa: ANN201 - C type
+def new_loop(physics_dt: float, att_div: int,  # noqa: ANN201 - C type
+             gains: tuple[float, ...]):
     """A configured ``Loop`` (raises RuntimeError where the module is unavailable)."""
     module = load()
     if module is None:
         raise RuntimeError(f"compiled inner loop unavailable: {_error}")
     loop = module.Loop(physics_dt, att_div)
-    loop.configure(gains(params, physics_dt))
+    loop.configure(gains)
     return loop

@@ -441,9 +441,6 @@ static PyObject *loop_get_esc(LoopObject *self, void *closure) { return esc_tupl
 static PyObject *loop_get_faults(LoopObject *self, void *closure) {
     return PyLong_FromLong(self->s.faults);
 }
-static PyObject *loop_get_thrusts(LoopObject *self, void *closure) {
-    return dtuple(self->s.thrusts, 4);
-}
 
 static PyMethodDef loop_methods[] = {
     {"configure", (PyCFunction)loop_configure, METH_VARARGS,
@@ -467,7 +464,6 @@ static PyMethodDef loop_methods[] = {
 static PyGetSetDef loop_getset[] = {
     {"esc", (getter)loop_get_esc, NULL, "ESC commands of the last step", NULL},
     {"faults", (getter)loop_get_faults, NULL, "mixes refused for a NaN input", NULL},
-    {"thrusts", (getter)loop_get_thrusts, NULL, "motor thrusts of the last mix", NULL},
     {NULL, NULL, NULL, NULL, NULL},
 };
 

@@ -97,10 +97,7 @@ _DECODE: dict[int, tuple[Any, bytes, Any, _Fields, tuple[int, ...] | None]] = {}
 
 
 def _decoder(msg_id: int) -> tuple[Any, bytes, Any, _Fields, tuple[int, ...] | None] | None:
-    try:
-        return _DECODE[msg_id]
-    except KeyError:
-        pass
+    """Build (and remember) the decoding entry of ``msg_id``; None for an unknown id."""
     cls = mavlink.mavlink_map.get(msg_id)
     if cls is None:
         return None

@@ -57,17 +57,17 @@ def _run(env: gym.Env, steps: int, seed: int) -> int:  # type: ignore[type-arg]
     return n
 
 
-def _fdm_only_steps_per_s(drones: int, env_steps: int, physics_hz: float = 250.0) -> float:
+def _fdm_only_steps_per_s(drones: int, env_steps: float, physics_hz: float = 250.0) -> float:
     """Env steps per second the bare physics of ``drones`` F450s allows (1 s per step)."""
     afs = [F450Airframe(AirframeConfig(start_alt_m=20.0 + i)) for i in range(drones)]
     for af in afs:
         af.set_motor_commands(0.416, 0.416, 0.416, 0.416)
-    n = int(physics_hz) * env_steps
+    n = int(round(physics_hz * env_steps))
     t = time.perf_counter()
     for _ in range(n):
         for af in afs:
             af.step()
-    return env_steps / (time.perf_counter() - t)
+    return n / physics_hz / (time.perf_counter() - t)
 
 
 def _inner_loop_cost(frames: int = 2500) -> dict[str, Any]:
@@ -81,12 +81,8 @@ def _inner_loop_cost(frames: int = 2500) -> dict[str, Any]:
     t = time.perf_counter()
     sim.advance(frames)
     flown = (time.perf_counter() - t) / frames * 1e6
-    af = F450Airframe(AirframeConfig(start_alt_m=20.0))
-    af.set_motor_commands(0.416, 0.416, 0.416, 0.416)
-    t = time.perf_counter()
-    for _ in range(frames):
-        af.step()
-    bare = (time.perf_counter() - t) / frames * 1e6
+    seconds = frames / sim.physics_hz
+    bare = 1e6 / (_fdm_only_steps_per_s(1, seconds, sim.physics_hz) * sim.physics_hz)
     return {"flown_us_per_frame": flown, "fdm_only_us_per_frame": bare,
             "inner_loop": sim.vehicles[0].autopilot.inner_loop}
 

@@ -74,6 +74,7 @@ class LockstepSim:
         ap = Autopilot(prm, self.physics_hz, self.position_hz, cfg.origin,
                        inner_loop=self.inner_loop)
         vehicle = Vehicle(sysid, airframe, ap)
+        self._fast = None  # advance() binds the vehicles anew
         if airborne:
             if cfg.start_alt_m <= 0.0:
                 raise ValueError("an airborne start needs start_alt_m > 0")

@@ -54,7 +54,7 @@ class TrafficPilot:
 
     def update(self, now: float) -> None:
         """Call every physics step (or more often than TRAFFIC_SETPOINT_PERIOD_S)."""
-        if now + 1e-9 < self._next_setpoint:
+        if not self.due(now):
             return
         self._next_setpoint = now + TRAFFIC_SETPOINT_PERIOD_S
         dt = TRAFFIC_SETPOINT_PERIOD_S
