@@ -126,6 +126,7 @@ class PinholeCamera:
                           [-math.sin(p), 0.0, math.cos(p)]])
         self._body_from_cam = mount @ BODY_FROM_CAM
         self._rays = np.zeros((h * w, 6), np.float32)
+        self._windows: dict[tuple[int, int, int, int], tuple[np.ndarray, np.ndarray]] = {}
         self._sky = np.array(COLOURS["sky"], np.float32) / 255.0
         sun = np.array(cfg.sun_ned, float)
         self._to_sun = (-sun / np.linalg.norm(sun)).astype(np.float32)
@@ -178,15 +179,24 @@ class PinholeCamera:
 
     def render(self, world: World, pos_ned: tuple[float, float, float], q: Quat,
                drones: list[tuple[tuple[float, float, float], Quat]] | None = None,
-               rgb: bool = True) -> Frame:
-        """Render depth (and RGB) from a body pose, with the given other drones."""
+               rgb: bool = True, window: tuple[int, int, int, int] | None = None) -> Frame:
+        """Render depth (and RGB) from a body pose, with the given other drones.
+
+        ``window`` (top, left, height, width) renders only that part of the image: the same
+        rays as the full frame's pixels there, so the same values, at a fraction of the cost
+        (the thesis' 20 x 100 and 30 x 100 crops are 5 and 8 % of a 256 x 144 frame).
+        """
         cfg = self.config
-        h, w = cfg.height, cfg.width
         r_wc, t = self.pose(pos_ned, q)
-        rays = self._rays
+        if window is None:
+            top, left, h, w = 0, 0, cfg.height, cfg.width
+            rays, dirs_cam = self._rays, self._dirs_cam
+        else:
+            top, left, h, w = window
+            rays, dirs_cam = self._window(top, left, h, w)
         rays[:, :3] = t
         dirs = rays[:, 3:]
-        np.matmul(self._dirs_cam, r_wc.T.astype(np.float32), out=dirs)
+        np.matmul(dirs_cam, r_wc.T.astype(np.float32), out=dirs)
         ans = world.scene.cast_rays(as_tensor(rays))
         depth = ans["t_hit"].numpy()
         gid = ans["geometry_ids"].numpy().astype(np.intp)
@@ -199,7 +209,7 @@ class PinholeCamera:
         palette, sky_row, drone_row0 = self._palette(world)
         row = np.where(miss, sky_row, gid) if rgb else None
         for k, (dpos, dq) in enumerate(drones or ()):
-            hit = self._cast_drone(dpos, dq, t, r_wc, dirs, depth)
+            hit = self._cast_drone(dpos, dq, t, r_wc, dirs, depth, (top, left, h, w))
             if hit is None:
                 continue
             sel, th, normals_w, part = hit
@@ -219,6 +229,22 @@ class PinholeCamera:
             level = (np.where(sky, elev, lam) * (_LEVELS - 1) + 0.5).astype(np.intp)
             image = np.take(palette, row * _LEVELS + level, axis=0).reshape(h, w, 3)
         return Frame(depth.reshape(h, w), image, cat.reshape(h, w), drone_idx.reshape(h, w))
+
+    def _window(self, top: int, left: int, height: int, width: int
+                ) -> tuple[np.ndarray, np.ndarray]:
+        """Ray buffer and camera-frame directions of one image window (cached)."""
+        key = (top, left, height, width)
+        got = self._windows.get(key)
+        if got is None:
+            cfg = self.config
+            if (height < 1 or width < 1 or top < 0 or left < 0 or top + height > cfg.height
+                    or left + width > cfg.width):
+                raise ValueError(f"window {key} (top, left, height, width) outside the "
+                                 f"{cfg.width}x{cfg.height} image")
+            d = self._dirs_cam.reshape(cfg.height, cfg.width, 3)
+            dirs = np.ascontiguousarray(d[top:top + height, left:left + width].reshape(-1, 3))
+            got = self._windows[key] = (np.zeros((height * width, 6), np.float32), dirs)
+        return got
 
     def _palette(self, world: World) -> tuple[np.ndarray, int, int]:
         """Shaded colours of every geometry, the sky and the drone parts, by light level.
@@ -242,11 +268,16 @@ class PinholeCamera:
             self._palette_key = key
         return self._palette_cache
 
-    def _cast_drone(self, dpos: tuple[float, float, float], dq: Quat, t: np.ndarray,
-                    r_wc: np.ndarray, dirs: np.ndarray, depth: np.ndarray
-                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
-        """Pixels where a drone is the nearest surface: (pixel ids, range, world normals,
-        drone part ids); only rays inside its projected bounding circle are cast."""
+    def drone_window(self, drone_ned: tuple[float, float, float],
+                     pos_ned: tuple[float, float, float], q: Quat
+                     ) -> tuple[int, int, int, int] | None:
+        """Window (top, left, height, width) of the image outside which a drone at drone_ned
+        cannot appear (its projected bounding circle, clipped), None when out of the frame."""
+        r_wc, t = self.pose(pos_ned, q)
+        return self._drone_window(drone_ned, t, r_wc)
+
+    def _drone_window(self, dpos: tuple[float, float, float], t: np.ndarray, r_wc: np.ndarray
+                      ) -> tuple[int, int, int, int] | None:
         cfg = self.config
         pc = r_wc.T @ (np.asarray(dpos, float) - t)
         if pc[2] <= 0.05:
@@ -258,8 +289,25 @@ class PinholeCamera:
         v0, v1 = int(max(0, math.floor(v - rad_px))), int(min(cfg.height, math.ceil(v + rad_px)))
         if u0 >= u1 or v0 >= v1:
             return None
-        cols, rows = np.meshgrid(np.arange(u0, u1), np.arange(v0, v1))
-        idx = (rows * cfg.width + cols).ravel()
+        return v0, u0, v1 - v0, u1 - u0
+
+    def _cast_drone(self, dpos: tuple[float, float, float], dq: Quat, t: np.ndarray,
+                    r_wc: np.ndarray, dirs: np.ndarray, depth: np.ndarray,
+                    window: tuple[int, int, int, int]
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+        """Pixels (of the rendered window) where a drone is the nearest surface: (pixel ids,
+        range, world normals, drone part ids); only rays inside its projected bounding circle
+        are cast."""
+        top, left, h, w = window
+        win = self._drone_window(dpos, t, r_wc)
+        if win is None:
+            return None
+        v0, u0 = max(top, win[0]), max(left, win[1])
+        v1, u1 = min(top + h, win[0] + win[2]), min(left + w, win[1] + win[3])
+        if u0 >= u1 or v0 >= v1:
+            return None
+        cols, rows = np.meshgrid(np.arange(u0 - left, u1 - left), np.arange(v0 - top, v1 - top))
+        idx = (rows * w + cols).ravel()
         r_wb = _rot_from_quat(dq)
         rays = np.empty((len(idx), 6), np.float32)
         rays[:, :3] = (t - np.asarray(dpos)) @ r_wb

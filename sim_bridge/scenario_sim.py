@@ -108,8 +108,11 @@ class ScenarioSim:
         n, e, d = v.airframe.read_position_velocity()[:3]
         return (n, e, d), quat_from_euler(*v.airframe.read_euler())
 
-    def render(self, rgb: bool = True, camera: PinholeCamera | None = None) -> Frame:
-        """The learner's front camera with every other drone at its current pose."""
+    def render(self, rgb: bool = True, camera: PinholeCamera | None = None,
+               window: tuple[int, int, int, int] | None = None) -> Frame:
+        """The learner's front camera with every other drone at its current pose (only the
+        ``window`` (top, left, height, width) of the image when given)."""
         pos, q = self.pose(self.learner)
         others = [self.pose(v) for v in self.sim.vehicles if v is not self.learner]
-        return (camera or self.camera).render(self.world, pos, q, others, rgb=rgb)
+        return (camera or self.camera).render(self.world, pos, q, others, rgb=rgb,
+                                              window=window)

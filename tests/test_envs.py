@@ -273,3 +273,50 @@ def test_detection_needs_the_target_visible():
                       scenario=parse_scenario(data, "occluded.toml")).unwrapped
     _, info = hidden.reset(seed=0)
     assert not info["detected"]  # the centre projects into the image, but a wall hides it
+
+
+def test_cropped_envs_render_only_the_crop_with_the_same_pixels():
+    """Counter2D (no detector) and Navigation render just their central crop: the image is
+    the full frame's crop, checked against a full render at every step."""
+    for name in ("thesis/ch5-case2.1", "thesis/ch4-nav-2drones"):
+        env = _make(name).unwrapped
+        o, _ = env.reset(seed=2)
+        cfg = env.config
+        for k in range(6):
+            full = env.ss.render(rgb=False)
+            crop = obs.center_crop(obs.depth_to_nearness(full.depth_m, cfg.depth_range_m),
+                                   cfg.crop_height, cfg.crop_width)
+            d = env._wall_distances()
+            if name.startswith("thesis/ch5"):
+                psi, _ = env.track_angles(env.observed_target())
+                want = obs.draw_geofence_grid(
+                    np.vstack([obs.track_angle_bar(cfg.crop_width, psi), crop]), min(d[:4]),
+                    cfg.grid_threshold_m)
+            else:
+                want = crop
+            np.testing.assert_array_equal(o["image"], want)
+            o, _, term, trunc, _ = env.step(1 if k % 3 else 0)
+            if term or trunc:
+                break
+
+
+@pytest.mark.parametrize(("alt_m", "in_crop"), [(4.0, True), (7.5, False)])
+def test_counter2d_detected_flag_sees_the_full_frame(alt_m, in_crop):
+    """Counter2D without the detector renders only its 30-row crop, but ``detected`` (and the
+    Chapter VII detection reward) still means the target is visible anywhere in the frame:
+    a target 3.5 m above the learner 8 m ahead is outside the crop and still detected."""
+    from sim_bridge.scenario import parse_scenario
+
+    data = {"name": "ahead", "seed": 1, "learner": {"start": [0.0, 0.0, 4.0]},
+            "env": {"kind": "counter2d", "detection_reward": 1.0},
+            "drone": [{"role": "target", "start": [8.0, 0.0, alt_m]}]}
+    env = gym.make("counterdrone/Counter2D-v0",
+                   scenario=parse_scenario(data, "ahead.toml")).unwrapped
+    _, info = env.reset(seed=0)
+    full = env.ss.render(rgb=False)
+    rows = np.nonzero((full.drone_index == 0).any(axis=1))[0]
+    top = (full.depth_m.shape[0] - env.config.crop_height) // 2
+    assert len(rows) > 0
+    assert ((rows >= top) & (rows < top + env.config.crop_height)).any() == in_crop
+    assert info["detected"]
+    assert env._frame.depth_m.shape == (env.config.crop_height, env.config.crop_width)

@@ -83,6 +83,33 @@ def test_other_drones_appear_at_their_current_pose():
     assert sky[2] > sky[0] and ground[1] > ground[2]  # blue sky, green grass
 
 
+def test_window_render_equals_the_crop_of_the_full_frame():
+    """A window renders the full frame's rays there: every value identical, other drones
+    included (also one cut by the window's edge), and a bad window is refused."""
+    world = build_world(Geofence(), NeighbourhoodLayout(), 0)
+    cam = PinholeCamera()
+    rng = np.random.default_rng(4)
+    seen = 0
+    for _ in range(40):
+        pos = (rng.uniform(-20, 20), rng.uniform(-20, 20), -rng.uniform(1, 10))
+        q = quat_from_euler(rng.uniform(-0.3, 0.3), rng.uniform(-0.3, 0.3), rng.uniform(-3, 3))
+        yaw = math.atan2(2 * (q[0] * q[3] + q[1] * q[2]), 1 - 2 * (q[2] ** 2 + q[3] ** 2))
+        ahead = rng.uniform(1.5, 5.0)
+        drone = ((pos[0] + ahead * math.cos(yaw) + rng.uniform(-1, 1),
+                  pos[1] + ahead * math.sin(yaw) + rng.uniform(-1, 1),
+                  pos[2] + rng.uniform(-0.5, 0.5)), quat_from_euler(0, 0, rng.uniform(-3, 3)))
+        full = cam.render(world, pos, q, [drone])
+        for top, left, h, w in ((57, 78, 30, 100), (62, 78, 20, 100), (0, 120, 144, 9)):
+            part = cam.render(world, pos, q, [drone], window=(top, left, h, w))
+            for name in ("depth_m", "rgb", "category", "drone_index"):
+                np.testing.assert_array_equal(getattr(part, name),
+                                              getattr(full, name)[top:top + h, left:left + w])
+            seen += int((part.drone_index == 0).any())
+    assert seen > 5  # the drone was inside windows often enough to test its rays
+    with pytest.raises(ValueError, match="outside the 256x144 image"):
+        cam.render(world, (0, 0, -4), quat_from_euler(0, 0, 0), window=(130, 0, 20, 100))
+
+
 def test_render_size_for_datasets():
     world = build_world(Geofence(), NeighbourhoodLayout(), 2)
     frame = PinholeCamera(CameraConfig(1280, 960)).render(world, (0, 0, -4),

@@ -149,6 +149,8 @@ class MavlinkPilotEnv(gym.Env):  # type: ignore[type-arg]
         self.world = scenario.build_world()
         self.ss: ScenarioSim | None = None
         self._frame: Frame | None = None
+        self._frame_window: tuple[int, int, int, int] | None = None
+        """The window of the image _frame holds; None: the whole image."""
         self.state = VehicleEstimate()
         """The learner's state as its MAVLink telemetry reports it."""
         self.steps = 0

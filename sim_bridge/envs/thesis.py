@@ -28,6 +28,7 @@ from autopilot_emulator.messages import (
     IGNORE_YAW_RATE,
     PositionTarget,
 )
+from sim_bridge.camera import Frame
 from sim_bridge.envs import observations as obs
 from sim_bridge.envs import rewards
 from sim_bridge.envs.core import EnvConfig, MavlinkPilotEnv, StepOutcome
@@ -140,9 +141,21 @@ class _ThesisEnv(MavlinkPilotEnv):
             "detection_source": DETECTION_SOURCE,
         }
 
-    def _depth(self) -> np.ndarray:
-        assert self.ss is not None
-        self._frame = frame = self.ss.render(rgb=False)
+    def _depth(self, crop: tuple[int, int] | None = None) -> np.ndarray:
+        """Nearness image of the camera: the full frame, or only its central ``crop``
+        (height, width), rendered alone (the same pixels as cropping the full frame)."""
+        ss = self.ss
+        assert ss is not None
+        window = None
+        if crop is not None:
+            cam = ss.camera.config
+            height, width = crop
+            if height > cam.height or width > cam.width:
+                raise ValueError(f"crop {height}x{width} larger than image "
+                                 f"{cam.height}x{cam.width}")
+            window = ((cam.height - height) // 2, (cam.width - width) // 2, height, width)
+        self._frame = frame = ss.render(rgb=False, window=window)
+        self._frame_window = window
         return obs.depth_to_nearness(frame.depth_m, self.config.depth_range_m)
 
     def _detect_box(self) -> tuple[int, int, int, int] | None:
@@ -155,7 +168,13 @@ class _ThesisEnv(MavlinkPilotEnv):
         if box is not None and ss.target is not None and self._frame is not None:
             others = [v for v in ss.vehicles if v is not ss.learner]
             k = others.index(ss.target)
-            if not (self._frame.drone_index == k).any():
+            frame: Frame | None = self._frame
+            if self._frame_window is not None:
+                # Only a crop was rendered: render where the target can appear as well.
+                win = ss.camera.drone_window(self.target_position(), self.learner_truth(),
+                                             self.learner_quat())
+                frame = ss.render(rgb=False, window=win) if win is not None else None
+            if frame is None or not (frame.drone_index == k).any():
                 box = None  # occluded
         self._detected = box is not None
         return box
@@ -332,11 +351,16 @@ class Counter2DEnv(_ThesisEnv):
 
     def _observe(self) -> dict[str, np.ndarray]:
         cfg = self.config
-        full = self._depth()
-        box = self._detect_box()
-        if cfg.detection and box is not None:
-            full = obs.paint_box(full, box, cfg.dart_circles)
-        crop = obs.center_crop(full, cfg.crop_height, cfg.crop_width)
+        if cfg.detection:
+            full = self._depth()
+            box = self._detect_box()
+            if box is not None:
+                full = obs.paint_box(full, box, cfg.dart_circles)
+            crop = obs.center_crop(full, cfg.crop_height, cfg.crop_width)
+        else:
+            # Only the crop is rendered; the detection flag still comes from the full view.
+            crop = self._depth((cfg.crop_height, cfg.crop_width))
+            self._detect_box()
         t = self.observed_target()
         psi, zeta = self.track_angles(t)
         img = np.vstack([obs.track_angle_bar(cfg.crop_width, psi), crop])
@@ -420,7 +444,7 @@ class NavigationEnv(_ThesisEnv):
 
     def _observe(self) -> dict[str, np.ndarray]:
         cfg = self.config
-        crop = obs.center_crop(self._depth(), cfg.crop_height, cfg.crop_width)
+        crop = self._depth((cfg.crop_height, cfg.crop_width))
         p = self.state.pos
         g = cfg.goal
         dx, dy = g[0] - p[0], g[1] - p[1]
