@@ -38,6 +38,7 @@ from sim_bridge.frames import GeoOrigin, Quat, Vec3, quat_from_euler, wrap_pi
 INNER_LOOPS = ("auto", "compiled", "python")
 _warned_fallback = False
 
+NAN = float("nan")
 ARMED_IDLE_ESC = 0.055
 """ESC command of armed, spinning-but-idle motors on the ground (PX4 DSHOT_MIN default)."""
 
@@ -97,7 +98,8 @@ class Autopilot:
         self._fixed_esc: float | None = 0.0
         self.inner_loop = _choose_inner_loop(inner_loop)
         """The backend in use: ``compiled`` or ``python``."""
-        self._c = (compiled.new_loop(self.physics_dt, self._att_div, self._gains())
+        self._c = (compiled.new_loop(self.physics_dt, self._att_div, self._gains(),
+                                     compiled.position_gains(self.pos_ctrl))
                    if self.inner_loop == "compiled" else None)
         """The compiled loop (``_inner_loop.Loop``), None on the Python backend."""
 
@@ -108,6 +110,7 @@ class Autopilot:
         self.mixer.set_thrust_model(self.params["THR_MDL_FAC"])
         if self._c is not None:
             self._c.configure(self._gains())
+            self._c.configure_position(compiled.position_gains(self.pos_ctrl))
 
     def _gains(self) -> tuple[float, ...]:
         return compiled.gains(self.rate_ctrl, self.att_ctrl, self.mixer)
@@ -180,22 +183,31 @@ class Autopilot:
             self.thrust = cmd.thrust_sp = 0.0
             if self._c is not None:
                 self._c.reset_rate()
+                self._c.reset_position()
             return
         self._fixed_esc = None
         yaw_sp = yaw if math.isnan(sp.yaw) else sp.yaw
+        self.yawspeed = sp.yawspeed
+        c = self._c
         if kind == "attitude":
-            self.q_sp = quat_from_euler(sp.roll, sp.pitch, yaw_sp)
+            self.q_sp = qs = quat_from_euler(sp.roll, sp.pitch, yaw_sp)
             self.thrust = sp.thrust
+            if c is not None:
+                c.set_setpoint(qs[0], qs[1], qs[2], qs[3], self.thrust, self.yawspeed,
+                               cmd.landed)
+        elif c is not None:
+            # Position loop, thrust to attitude and the inner setpoint in one C call.
+            p, v, a = sp.pos, sp.vel, sp.acc
+            tilt = sp.tilt_max
+            q0, q1, q2, q3, self.thrust = c.position(
+                n, e, d, vn, ve, vd, p[0], p[1], p[2], v[0], v[1], v[2], a[0], a[1], a[2],
+                NAN if tilt is None else tilt, yaw_sp, self.yawspeed, cmd.landed)
+            self.q_sp = (q0, q1, q2, q3)
         else:
             thr = self.pos_ctrl.update((n, e, d), (vn, ve, vd), sp.pos, sp.vel, sp.acc,
                                        sp.tilt_max)
             self.q_sp, self.thrust = thrust_to_attitude(thr, yaw_sp)
-        self.yawspeed = sp.yawspeed
         cmd.thrust_sp = self.thrust
-        c = self._c
-        if c is not None:
-            qs = self.q_sp
-            c.set_setpoint(qs[0], qs[1], qs[2], qs[3], self.thrust, self.yawspeed, cmd.landed)
 
     @property
     def fixed_esc(self) -> float | None:

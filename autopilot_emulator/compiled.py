@@ -1,15 +1,16 @@
-"""The inner loop (attitude, rate, mixer) compiled from ``inner_loop.c`` as a CPython extension.
+"""The control cascade (position, attitude, rate, mixer) compiled from ``inner_loop.c`` as a
+CPython extension.
 
 The inner loop runs every physics step for every drone: in Python it was the largest share of
-an environment step after the FDM itself. The C port does the same arithmetic in the same
-order, so a compiled and a Python autopilot give bit-identical flights
-(``tests/test_inner_loop.py``); its ``advance`` also runs whole frames (inner loop, ESC writes,
-JSBSim's run) without returning to the interpreter. The module is compiled on first use with
-the system C compiler (``$CC``, else ``cc``) and the running Python's headers into the user
-cache folder, named by a hash of the source, flags and interpreter, built under a scratch name
-and renamed into place (parallel processes are safe). Where that fails, ``available()`` is
-False with the reason in ``unavailable_reason()``, and ``Autopilot`` falls back to the Python
-reference.
+an environment step after the FDM itself; the position loop followed. The C port does the
+same arithmetic in the same order, so a compiled and a Python autopilot give bit-identical
+flights (``tests/test_inner_loop.py``); its ``advance`` also runs whole frames (inner loop,
+ESC writes, JSBSim's run) without returning to the interpreter. The module is compiled on
+first use with the system C compiler (``$CC``, else ``cc``) and the running Python's headers
+into the user cache folder, named by a hash of the source, flags and interpreter, built under
+a scratch name and renamed into place (parallel processes are safe). Where that fails,
+``available()`` is False with the reason in ``unavailable_reason()``, and ``Autopilot`` falls
+back to the Python reference.
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ import sysconfig
 import tempfile
 from types import ModuleType
 
-from autopilot_emulator.control import AttitudeController, RateController
+from autopilot_emulator.control import AttitudeController, PositionController, RateController
 from autopilot_emulator.mixer import QuadXMixer
 from sim_bridge.cache import cache_dir
 
@@ -108,12 +109,21 @@ def gains(rc: RateController, ac: AttitudeController, mx: QuadXMixer) -> tuple[f
             mx.f, mx._a, mx._a2, mx._4f, mx._inv2f)
 
 
+def position_gains(pc: PositionController) -> tuple[float, ...]:
+    """The 23 gains ``Loop.configure_position`` takes, read off a configured controller."""
+    return (*pc.pos_p, *pc.vel_p, *pc.vel_i, *pc.vel_d, pc.hover, pc.thr_min, pc.thr_max,
+            pc.thr_xy_marg, pc.tilt_max, pc.cos_tilt_max, pc.vel_max_xy, pc.vel_max_up,
+            pc.vel_max_dn, pc.veld_alpha, pc.dt)
+
+
 def new_loop(physics_dt: float, att_div: int,  # noqa: ANN201 - C type
-             gains: tuple[float, ...]):
+             gains: tuple[float, ...], position_gains: tuple[float, ...]):
     """A configured ``Loop`` (raises RuntimeError where the module is unavailable)."""
     module = load()
     if module is None:
         raise RuntimeError(f"compiled inner loop unavailable: {_error}")
     loop = module.Loop(physics_dt, att_div)
     loop.configure(gains)
+    loop.configure_position(position_gains)
+    loop.reset_position()
     return loop

@@ -436,12 +436,13 @@ def _constrain_xy(
     if fx != fx or fy != fy:
         fx = fy = 0.0
     sx, sy = vx + fx, vy + fy
-    if math.hypot(sx, sy) <= max_norm:
+    # Norms by sqrt of the sum of squares (not math.hypot): the C port computes the same.
+    if math.sqrt(sx * sx + sy * sy) <= max_norm:
         return sx, sy
-    vn = math.hypot(vx, vy)
+    vn = math.sqrt(vx * vx + vy * vy)
     if vn >= max_norm:
         return vx / vn * max_norm, vy / vn * max_norm
-    fn = math.hypot(fx, fy)
+    fn = math.sqrt(fx * fx + fy * fy)
     if fn < 1e-6:
         return sx, sy
     # Largest s with |v + s f| = max_norm.

@@ -1,8 +1,9 @@
-/* The autopilot's inner loop in C: attitude P, body-rate PID and quad-X mixer.
+/* The autopilot's control cascade in C: position/velocity control, attitude P, body-rate
+ * PID and quad-X mixer.
  *
- * A line-for-line port of AttitudeController.update, RateController.update and
- * QuadXMixer.mix (control.py, mixer.py), with the same floating-point operations in the same
- * order, so that both give the same commands to the last bit (tests/test_inner_loop.py flies
+ * A line-for-line port of PositionController.update with thrust_to_attitude,
+ * AttitudeController.update, RateController.update and QuadXMixer.mix (control.py, mixer.py),
+ * with the same floating-point operations in the same order, so that both give the same commands to the last bit (tests/test_inner_loop.py flies
  * both). The Python classes stay the reference and the fallback where no C compiler or no
  * Python headers exist; autopilot_emulator/compiled.py builds and imports this file as the
  * extension module autopilot_emulator._inner_loop.
@@ -236,6 +237,212 @@ static void mix(InnerLoop *s) {
     }
 }
 
+/* -- the position loop (PositionController.update, thrust_to_attitude) ---------------- */
+
+#define GRAVITY 9.80665
+
+typedef struct {
+    double pos_p[3], vel_p[3], vel_i[3], vel_d[3];
+    double hover, thr_min, thr_max, thr_xy_marg, tilt_max, cos_tilt_max;
+    double vel_max_xy, vel_max_up, vel_max_dn, veld_alpha, dt;
+    double vel_int[3], vel_dot[3], prev_vel[3];
+    int has_prev;
+    double vel_sp[3], acc_sp[3], thr_sp[3];
+} PositionLoop;
+
+static void position_reset(PositionLoop *c) {
+    for (int i = 0; i < 3; i++) {
+        c->vel_int[i] = 0.0;
+        c->vel_dot[i] = 0.0;
+        c->vel_sp[i] = 0.0;
+        c->acc_sp[i] = 0.0;
+        c->thr_sp[i] = 0.0;
+    }
+    c->thr_sp[2] = -c->hover;
+    c->has_prev = 0;
+}
+
+/* Python's min(a, b) and max(a, b): the first argument unless the second compares past it. */
+static double pmin(double a, double b) { return b < a ? b : a; }
+static double pmax(double a, double b) { return b > a ? b : a; }
+
+static double add_if_not_nan(double setpoint, double addition) {
+    if (setpoint != setpoint) return addition;
+    if (addition != addition) return setpoint;
+    return setpoint + addition;
+}
+
+/* _constrain_xy: v + f limited to max_norm, keeping as much of v as fits. */
+static void constrain_xy(double vx, double vy, double fx, double fy, double max_norm,
+                         double *ox, double *oy) {
+    if (fx != fx || fy != fy) fx = fy = 0.0;
+    double sx = vx + fx, sy = vy + fy;
+    if (sqrt(sx * sx + sy * sy) <= max_norm) {
+        *ox = sx; *oy = sy;
+        return;
+    }
+    double vn = sqrt(vx * vx + vy * vy);
+    if (vn >= max_norm) {
+        *ox = vx / vn * max_norm; *oy = vy / vn * max_norm;
+        return;
+    }
+    double fn = sqrt(fx * fx + fy * fy);
+    if (fn < 1e-6) {
+        *ox = sx; *oy = sy;
+        return;
+    }
+    double ux = fx / fn, uy = fy / fn;
+    double b = vx * ux + vy * uy;
+    double c = vn * vn - max_norm * max_norm;
+    double t = -b + sqrt(b * b - c);
+    *ox = vx + ux * t; *oy = vy + uy * t;
+}
+
+static void limit_tilt(double *b, double max_angle) {
+    double dot = pmin(pmax(b[2], -1.0), 1.0);
+    double angle = acos(dot);
+    if (angle <= max_angle) return;
+    double rx = b[0], ry = b[1];
+    double n = sqrt(rx * rx + ry * ry);
+    if (n < 1e-7) {
+        rx = 1.0; ry = 0.0; n = 1.0;
+    }
+    double k = sin(max_angle) / n;
+    b[0] = rx * k;
+    b[1] = ry * k;
+    b[2] = cos(max_angle);
+}
+
+/* PositionController.update; tilt_max NaN for None. The thrust vector lands in thr_sp. */
+static void position(PositionLoop *c, const double *pos, const double *vel,
+                     const double *pos_sp, const double *vel_sp, const double *acc_sp,
+                     double tilt_max) {
+    double dt = c->dt;
+    double vx = vel[0], vy = vel[1], vz = vel[2];
+    double *vd = c->vel_dot;
+    if (c->has_prev) {
+        double a = c->veld_alpha;
+        double k = 1.0 / dt;
+        vd[0] += a * ((vx - c->prev_vel[0]) * k - vd[0]);
+        vd[1] += a * ((vy - c->prev_vel[1]) * k - vd[1]);
+        vd[2] += a * ((vz - c->prev_vel[2]) * k - vd[2]);
+    }
+    for (int i = 0; i < 3; i++) c->prev_vel[i] = vel[i];
+    c->has_prev = 1;
+
+    double px = (pos_sp[0] - pos[0]) * c->pos_p[0];
+    double py = (pos_sp[1] - pos[1]) * c->pos_p[1];
+    double pz = (pos_sp[2] - pos[2]) * c->pos_p[2];
+    double sx = add_if_not_nan(vel_sp[0], px);
+    double sy = add_if_not_nan(vel_sp[1], py);
+    double sz = add_if_not_nan(vel_sp[2], pz);
+    px = px != px ? 0.0 : px;
+    py = py != py ? 0.0 : py;
+    double vmax = c->vel_max_xy;
+    if (sx * sx + sy * sy > vmax * vmax) constrain_xy(px, py, sx - px, sy - py, vmax, &sx, &sy);
+    if (sz == sz) sz = sz < -c->vel_max_up ? -c->vel_max_up : pmin(sz, c->vel_max_dn);
+    c->vel_sp[0] = sx; c->vel_sp[1] = sy; c->vel_sp[2] = sz;
+
+    const double *vp = c->vel_p, *vi = c->vel_i, *vdg = c->vel_d;
+    double *vint = c->vel_int;
+    double ex = sx - vx, ey = sy - vy, ez = sz - vz;
+    double ax = add_if_not_nan(acc_sp[0], ex * vp[0] + vint[0] - vd[0] * vdg[0]);
+    double ay = add_if_not_nan(acc_sp[1], ey * vp[1] + vint[1] - vd[1] * vdg[1]);
+    double az = add_if_not_nan(acc_sp[2], ez * vp[2] + vint[2] - vd[2] * vdg[2]);
+    ax = ax != ax ? 0.0 : ax;
+    ay = ay != ay ? 0.0 : ay;
+    az = az != az ? 0.0 : az;
+    c->acc_sp[0] = ax; c->acc_sp[1] = ay; c->acc_sp[2] = az;
+
+    double hover = c->hover;
+    double n = sqrt(ax * ax + ay * ay + GRAVITY * GRAVITY);
+    double b[3] = {-ax / n, -ay / n, GRAVITY / n};
+    if (tilt_max == tilt_max)
+        limit_tilt(b, tilt_max);
+    else if (b[2] < c->cos_tilt_max)
+        limit_tilt(b, c->tilt_max);
+    double collective = (az * (hover / GRAVITY) - hover) / b[2];
+    collective = pmin(collective, -c->thr_min);
+    double tx = b[0] * collective, ty = b[1] * collective, tz = b[2] * collective;
+
+    if ((tz >= -c->thr_min && ez >= 0.0) || (tz <= -c->thr_max && ez <= 0.0)) ez = 0.0;
+    double thr_xy = sqrt(tx * tx + ty * ty);
+    double tmax2 = c->thr_max * c->thr_max;
+    double alloc_xy = pmin(thr_xy, c->thr_xy_marg);
+    tz = pmax(tz, -sqrt(tmax2 - alloc_xy * alloc_xy));
+    double max_xy = sqrt(pmax(tmax2 - tz * tz, 0.0));
+    if (thr_xy > max_xy) {
+        double k = max_xy / thr_xy;
+        tx *= k;
+        ty *= k;
+    }
+    double kprod = GRAVITY / hover;
+    double ax_prod = tx * kprod, ay_prod = ty * kprod;
+    if (ax * ax + ay * ay > ax_prod * ax_prod + ay_prod * ay_prod) {
+        double arw = 2.0 / vp[0];
+        ex -= arw * (ax - ax_prod);
+        ey -= arw * (ay - ay_prod);
+    }
+    if (ex == ex) vint[0] += ex * vi[0] * dt;
+    if (ey == ey) vint[1] += ey * vi[1] * dt;
+    if (ez == ez) {
+        double v = vint[2] + ez * vi[2] * dt;
+        vint[2] = v > GRAVITY ? GRAVITY : pmax(v, -GRAVITY);
+    }
+    c->thr_sp[0] = tx; c->thr_sp[1] = ty; c->thr_sp[2] = tz;
+}
+
+/* quat_from_dcm_columns (frames.py). */
+static void quat_from_dcm_columns(const double *bx, const double *by, const double *bz,
+                                  double *q) {
+    double r00 = bx[0], r10 = bx[1], r20 = bx[2];
+    double r01 = by[0], r11 = by[1], r21 = by[2];
+    double r02 = bz[0], r12 = bz[1], r22 = bz[2];
+    double tr = r00 + r11 + r22;
+    double s;
+    if (tr > 0.0) {
+        s = 2.0 * sqrt(tr + 1.0);
+        q[0] = 0.25 * s; q[1] = (r21 - r12) / s; q[2] = (r02 - r20) / s; q[3] = (r10 - r01) / s;
+    } else if (r00 > r11 && r00 > r22) {
+        s = 2.0 * sqrt(1.0 + r00 - r11 - r22);
+        q[0] = (r21 - r12) / s; q[1] = 0.25 * s; q[2] = (r01 + r10) / s; q[3] = (r02 + r20) / s;
+    } else if (r11 > r22) {
+        s = 2.0 * sqrt(1.0 + r11 - r00 - r22);
+        q[0] = (r02 - r20) / s; q[1] = (r01 + r10) / s; q[2] = 0.25 * s; q[3] = (r12 + r21) / s;
+    } else {
+        s = 2.0 * sqrt(1.0 + r22 - r00 - r11);
+        q[0] = (r10 - r01) / s; q[1] = (r02 + r20) / s; q[2] = (r12 + r21) / s; q[3] = 0.25 * s;
+    }
+}
+
+/* thrust_to_attitude: attitude quaternion q and collective thrust (returned) of thr at yaw. */
+static double thrust_to_attitude(const double *thr, double yaw, double *q) {
+    double bz[3] = {-thr[0], -thr[1], -thr[2]};
+    double n = sqrt(bz[0] * bz[0] + bz[1] * bz[1] + bz[2] * bz[2]);
+    if (n < 1e-7) {
+        bz[0] = 0.0; bz[1] = 0.0; bz[2] = 1.0; n = 1.0;
+    }
+    bz[0] /= n;
+    bz[1] /= n;
+    bz[2] /= n;
+    double yc0 = -sin(yaw), yc1 = cos(yaw);
+    double bx[3] = {yc1 * bz[2], -yc0 * bz[2], yc0 * bz[1] - yc1 * bz[0]};
+    if (bz[2] < 0.0) {
+        bx[0] = -bx[0]; bx[1] = -bx[1]; bx[2] = -bx[2];
+    }
+    if (fabs(bz[2]) < 1e-6) {
+        bx[0] = 0.0; bx[1] = 0.0; bx[2] = 1.0;
+    }
+    double m = sqrt(bx[0] * bx[0] + bx[1] * bx[1] + bx[2] * bx[2]);
+    bx[0] /= m;
+    bx[1] /= m;
+    bx[2] /= m;
+    double by[3] = {bz[1] * bx[2] - bz[2] * bx[1], bz[2] * bx[0] - bz[0] * bx[2],
+                    bz[0] * bx[1] - bz[1] * bx[0]};
+    quat_from_dcm_columns(bx, by, bz, q);
+    return sqrt(thr[0] * thr[0] + thr[1] * thr[1] + thr[2] * thr[2]);
+}
+
 /* -- the Python type ------------------------------------------------------------------- */
 
 #define N_GET 6 /* p, q, r, phi, theta, psi */
@@ -244,6 +451,7 @@ static void mix(InnerLoop *s) {
 typedef struct {
     PyObject_HEAD
     InnerLoop s;
+    PositionLoop pc;
     int att_div;
     double fixed; /* ESC command of every motor while >= 0 (off / idle); < 0: controlled */
     int frozen;   /* a crashed FDM: no run */
@@ -282,6 +490,7 @@ static int loop_init(LoopObject *self, PyObject *args, PyObject *kwds) {
         return -1;
     }
     memset(&self->s, 0, sizeof(InnerLoop));
+    memset(&self->pc, 0, sizeof(PositionLoop));
     self->s.rate_dt = dt;
     self->s.q_sp[0] = 1.0;
     self->att_div = att_div;
@@ -346,6 +555,70 @@ static PyObject *loop_set_mode(LoopObject *self, PyObject *args) {
     self->fixed = fixed;
     self->frozen = frozen;
     Py_RETURN_NONE;
+}
+
+static PyObject *loop_configure_position(LoopObject *self, PyObject *args) {
+    double v[23];
+    if (!PyArg_ParseTuple(args, "(ddddddddddddddddddddddd)", &v[0], &v[1], &v[2], &v[3],
+                          &v[4], &v[5], &v[6], &v[7], &v[8], &v[9], &v[10], &v[11], &v[12],
+                          &v[13], &v[14], &v[15], &v[16], &v[17], &v[18], &v[19], &v[20],
+                          &v[21], &v[22]))
+        return NULL;
+    PositionLoop *c = &self->pc;
+    if (!(v[22] > 0.0)) {
+        PyErr_SetString(PyExc_ValueError, "position-loop dt must be > 0");
+        return NULL;
+    }
+    for (int i = 0; i < 3; i++) {
+        c->pos_p[i] = v[i];
+        c->vel_p[i] = v[3 + i];
+        c->vel_i[i] = v[6 + i];
+        c->vel_d[i] = v[9 + i];
+    }
+    c->hover = v[12];
+    c->thr_min = v[13];
+    c->thr_max = v[14];
+    c->thr_xy_marg = v[15];
+    c->tilt_max = v[16];
+    c->cos_tilt_max = v[17];
+    c->vel_max_xy = v[18];
+    c->vel_max_up = v[19];
+    c->vel_max_dn = v[20];
+    c->veld_alpha = v[21];
+    c->dt = v[22];
+    Py_RETURN_NONE;
+}
+
+static PyObject *loop_reset_position(LoopObject *self, PyObject *unused) {
+    position_reset(&self->pc);
+    Py_RETURN_NONE;
+}
+
+static int doubles(PyObject *const *args, Py_ssize_t n, Py_ssize_t want, double *out);
+
+/* position(n, e, d, vn, ve, vd, pos_sp x3, vel_sp x3, acc_sp x3, tilt_max, yaw, yawspeed,
+ * landed) -> (qw, qx, qy, qz, thrust): the position step, its attitude setpoint taken as the
+ * inner loop's (set_setpoint) in the same call. */
+static PyObject *loop_position(LoopObject *self, PyObject *const *args, Py_ssize_t n) {
+    double v[18];
+    if (n != 19) {
+        PyErr_SetString(PyExc_TypeError, "position() takes 19 arguments");
+        return NULL;
+    }
+    if (doubles(args, 18, 18, v) < 0) return NULL;
+    int landed = PyObject_IsTrue(args[18]);
+    if (landed < 0) return NULL;
+    PositionLoop *c = &self->pc;
+    if (!(c->dt > 0.0)) {
+        PyErr_SetString(PyExc_RuntimeError, "position loop not configured");
+        return NULL;
+    }
+    position(c, v, v + 3, v + 6, v + 9, v + 12, v[15]);
+    InnerLoop *s = &self->s;
+    s->thrust = thrust_to_attitude(c->thr_sp, v[16], s->q_sp);
+    s->yawspeed = v[17];
+    s->landed = landed;
+    return Py_BuildValue("(ddddd)", s->q_sp[0], s->q_sp[1], s->q_sp[2], s->q_sp[3], s->thrust);
 }
 
 static PyObject *loop_reset_rate(LoopObject *self, PyObject *unused) {
@@ -428,13 +701,17 @@ static PyObject *btuple(const int *v) {
 
 static PyObject *loop_state(LoopObject *self, PyObject *unused) {
     InnerLoop *s = &self->s;
+    PositionLoop *c = &self->pc;
     return Py_BuildValue(
-        "{sNsNsNsNsNsNsNsNsNsNsdsdsOsl}", "esc", dtuple(s->esc, 4), "thrusts",
+        "{sNsNsNsNsNsNsNsNsNsNsdsdsOslsNsNsNsNsNsO}", "esc", dtuple(s->esc, 4), "thrusts",
         dtuple(s->thrusts, 4), "torque", dtuple(s->torque, 3), "rates_sp", dtuple(s->rates_sp, 3),
         "integral", dtuple(s->integral, 3), "accel", dtuple(s->accel, 3), "q_sp",
         dtuple(s->q_sp, 4), "rate_kp", dtuple(s->rate_kp, 3), "sat_pos", btuple(s->sat_pos),
         "sat_neg", btuple(s->sat_neg), "thrust", s->thrust, "mdl_inv2f", s->mdl_inv2f,
-        "landed", s->landed ? Py_True : Py_False, "faults", s->faults);
+        "landed", s->landed ? Py_True : Py_False, "faults", s->faults,
+        "vel_int", dtuple(c->vel_int, 3), "vel_dot", dtuple(c->vel_dot, 3),
+        "vel_sp", dtuple(c->vel_sp, 3), "acc_sp", dtuple(c->acc_sp, 3),
+        "thr_sp", dtuple(c->thr_sp, 3), "has_prev_vel", c->has_prev ? Py_True : Py_False);
 }
 
 static PyObject *loop_get_esc(LoopObject *self, void *closure) { return esc_tuple(&self->s); }
@@ -451,6 +728,15 @@ static PyMethodDef loop_methods[] = {
     {"set_mode", (PyCFunction)loop_set_mode, METH_VARARGS,
      "set_mode(fixed, frozen): fixed ESC command (< 0: controlled); frozen: skip run()"},
     {"reset_rate", (PyCFunction)loop_reset_rate, METH_NOARGS, "zero the rate-loop state"},
+    {"configure_position", (PyCFunction)loop_configure_position, METH_VARARGS,
+     "configure_position(gains): pos_p[3] vel_p[3] vel_i[3] vel_d[3] hover thr_min thr_max "
+     "thr_xy_marg tilt_max cos_tilt_max vel_max_xy vel_max_up vel_max_dn veld_alpha dt "
+     "(23 floats)"},
+    {"reset_position", (PyCFunction)loop_reset_position, METH_NOARGS,
+     "the position loop's PositionController.reset"},
+    {"position", (PyCFunction)(void (*)(void))loop_position, METH_FASTCALL,
+     "position(n, e, d, vn, ve, vd, pos_sp[3], vel_sp[3], acc_sp[3], tilt_max (NaN: none), "
+     "yaw, yawspeed, landed) -> (qw, qx, qy, qz, thrust), also set as the inner setpoint"},
     {"step_rate", (PyCFunction)(void (*)(void))loop_step_rate, METH_FASTCALL,
      "step_rate(p, q, r) -> ESC commands"},
     {"step_attitude_rate", (PyCFunction)(void (*)(void))loop_step_attitude_rate,

@@ -165,3 +165,47 @@ def test_a_compile_error_is_reported(monkeypatch: pytest.MonkeyPatch, tmp_path) 
     assert not compiled.available()
     assert "failed" in (compiled.unavailable_reason() or "")
     assert not list(tmp_path.glob("counterdrone-inner-loop-*"))  # no half-built library left
+
+
+@needs_compiler
+def test_compiled_position_loop_matches_the_reference_on_hard_cases() -> None:
+    """Loop.position against PositionController.update + thrust_to_attitude, to the bit, on
+    random states and setpoints with NaN (free) components, horizontal limits exceeded by the
+    position correction and by the feed-forward, a landing tilt limit, and yaw across +-pi."""
+    import random
+
+    from autopilot_emulator.control import PositionController, thrust_to_attitude
+    from autopilot_emulator.params import Parameters
+
+    nan = float("nan")
+    rng = random.Random(3)
+    prm = Parameters()
+    ref = PositionController(prm, 0.02)
+    c = compiled.new_loop(0.004, 2, Autopilot(prm, inner_loop="compiled")._gains(),
+                          compiled.position_gains(ref))
+
+    def maybe(x: float, p_nan: float) -> float:
+        return nan if rng.random() < p_nan else x
+
+    for i in range(3000):
+        if i % 500 == 0:
+            ref.reset()
+            c.reset_position()
+        pos = tuple(rng.uniform(-50, 50) for _ in range(3))
+        vel = tuple(rng.uniform(-15, 15) for _ in range(3))
+        far = rng.random() < 0.3  # a position error large enough to exceed MPC_XY_VEL_MAX
+        psp = tuple(maybe(p + rng.uniform(-40, 40) * (1 if far else 0.05), 0.4) for p in pos)
+        vsp = tuple(maybe(rng.uniform(-20, 20), 0.3) for _ in range(3))
+        asp = tuple(maybe(rng.uniform(-25, 25), 0.7) for _ in range(3))
+        tilt = math.radians(12.0) if rng.random() < 0.2 else None
+        yaw = rng.uniform(-math.pi, math.pi)
+        thr = ref.update(pos, vel, psp, vsp, asp, tilt)
+        q, thrust = thrust_to_attitude(thr, yaw)
+        got = c.position(*pos, *vel, *psp, *vsp, *asp, nan if tilt is None else tilt, yaw,
+                         0.5, False)
+        assert got == (*q, thrust), i
+        st = c.state()
+        assert st["vel_int"] == tuple(ref.vel_int) and st["vel_dot"] == tuple(ref.vel_dot)
+        assert st["vel_sp"] == ref.vel_sp or all(
+            a == b or (a != a and b != b) for a, b in zip(st["vel_sp"], ref.vel_sp, strict=True))
+        assert st["q_sp"] == q and st["thrust"] == thrust  # the inner loop's setpoint
