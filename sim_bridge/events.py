@@ -58,20 +58,42 @@ def reach_time_s(gap_m: float, speed_m_s: float, accel_m_s2: float = MAX_ACCEL_M
     return 2.0 * gap_m / (speed_m_s + math.sqrt(speed_m_s * speed_m_s + 2.0 * accel_m_s2 * gap_m))
 
 
+GROUND_MARGIN_M = 1.0
+"""The F450's gear cannot touch the ground while its CG is higher than this (the contact
+points are 0.22 m from the CG in Gear.xml; the margin covers any attitude)."""
+
+
 class EventMonitor:
-    """Checks events; remembers, per drone, until when no static obstacle can be within reach
-    (``reach_time_s`` of the gap at the last query with the speed then): the exact mesh query
-    runs only when a drone may be near something."""
+    """Checks events, skipping what provably cannot have happened.
+
+    Per drone it remembers until when no static obstacle can be within reach (``reach_time_s``
+    of the gap at the last mesh query, with the speed then): the exact mesh query runs only
+    when a drone may be near something. After a check with no event it also bounds the time
+    before *any* event can occur (the nearest obstacle, geofence wall, ground margin, other
+    drone and catch radius, each covered at the speeds then plus the acceleration bound) and
+    answers checks before then with no events, unless an airframe reports a crash.
+    """
 
     def __init__(self, world: World) -> None:
         self.world = world
         self._safe_until: dict[int, float] = {}
+        self._quiet_until = -math.inf
+        self._quiet_key: tuple[object, ...] = ()
+        """What the bound was computed for (drones, learner, target, catch radius)."""
         self.queries = 0
+        self.skipped = 0
+        """Checks answered by the bound alone."""
 
     def check(self, vehicles: list[Vehicle], learner: Vehicle, target: Vehicle | None,
               catch_radius_m: float, now: float, camera: PinholeCamera | None = None,
               expect_flight: bool = True) -> list[Event]:
         """All events of this instant, learner's first."""
+        key = (tuple(v.sysid for v in vehicles), learner.sysid,
+               None if target is None else target.sysid, catch_radius_m)
+        if (now < self._quiet_until and key == self._quiet_key
+                and all(v.airframe.crashed is None for v in vehicles)):
+            self.skipped += 1
+            return []
         world = self.world
         events: list[Event] = []
         pos = {}
@@ -120,4 +142,34 @@ class EventMonitor:
                     events.append(Event("collision", "drone", me.sysid, pos[me.sysid], now,
                                         other.sysid, innocent))
         events.sort(key=lambda ev: ev.sysid != learner.sysid)
+        self._quiet_key = key
+        self._quiet_until = (-math.inf if events else
+                             self._quiet_time(vehicles, learner, target, catch_radius_m, now,
+                                              pos, speed))
         return events
+
+    def _quiet_time(self, vehicles: list[Vehicle], learner: Vehicle, target: Vehicle | None,
+                    catch_radius_m: float, now: float,
+                    pos: dict[int, tuple[float, float, float]], speed: dict[int, float]
+                    ) -> float:
+        """The time before which no event can occur, from the states of this instant."""
+        fence = self.world.geofence
+        quiet = math.inf
+        for v in vehicles:
+            p = pos[v.sysid]
+            walls = fence.distances(*p)
+            gap = min(walls[:4])
+            gap = min(gap, walls[5], -p[2] - GROUND_MARGIN_M)
+            if fence.floor_alt_m > 0.0:
+                gap = min(gap, walls[4])
+            quiet = min(quiet, self._safe_until.get(v.sysid, now),
+                        now + reach_time_s(gap, speed[v.sysid]))
+        for i, a in enumerate(vehicles):
+            for b in vehicles[i + 1:]:
+                pair = {a.sysid, b.sysid}
+                edge = (catch_radius_m if target is not None
+                        and pair == {learner.sysid, target.sysid} else 2.0 * DRONE_RADIUS_M)
+                gap = math.dist(pos[a.sysid], pos[b.sysid]) - edge
+                quiet = min(quiet, now + reach_time_s(gap, speed[a.sysid] + speed[b.sysid],
+                                                      2.0 * MAX_ACCEL_M_S2))
+        return quiet

@@ -396,6 +396,7 @@ def test_skipped_obstacle_queries_miss_no_collision():
                 cmd.set_position_target(sp, ss.time_s)
                 if always_query:
                     mon._safe_until.clear()
+                    mon._quiet_until = -math.inf
                 events = mon.check(ss.sim.vehicles, ss.learner, None, 0.5, ss.time_s)
                 if events:
                     return events[0], mon.queries
@@ -407,3 +408,41 @@ def test_skipped_obstacle_queries_miss_no_collision():
     assert ref.category == skip.category == "house"
     assert skip.time_s == ref.time_s and skip.position_ned == ref.position_ned
     assert skip_queries < ref_queries / 2
+
+
+@pytest.mark.parametrize(("case", "velocity", "kind"), [
+    ("catch", (6.0, 0.0, 0.0), "catch"),
+    ("drone", (0.0, 6.0, 0.0), "collision"),
+    ("geofence", (0.0, 0.0, -5.0), "geofence"),
+    ("ground", (0.0, 0.0, 3.0), "collision"),
+])
+def test_quiet_bound_misses_no_event(case, velocity, kind):
+    """Checks answered by the no-event bound (nothing within reach of any drone) give the
+    same answer, at every check, as a monitor that checks everything every time: a catch, a
+    drone collision, a geofence wall and the ground all come at the same check, with the
+    same events, and most checks before them were skipped."""
+    from sim_bridge.events import EventMonitor
+
+    sc = _scenario(learner={"start": [0.0, 0.0, 5.0]},
+                   geofence={"x_min": -60.0, "x_max": 60.0, "y_min": -60.0, "y_max": 60.0,
+                             "ceiling_alt_m": 30.0},
+                   drone=[{"role": "target", "start": [30.0, 0.0, 5.0]},
+                          {"role": "obstacle", "start": [0.0, 25.0, 5.0]}])
+    ss = ScenarioSim(sc)
+    bounded = EventMonitor(ss.world)
+    cmd = ss.learner.autopilot.commander
+    sp = PositionTarget.velocity_ned(*velocity, yaw=0.0)
+    cmd.set_position_target(sp, ss.time_s)
+    assert cmd.set_mode(NavState.OFFBOARD, ss.time_s).accepted
+    args = (ss.sim.vehicles, ss.learner, ss.target, sc.catch_radius_m)
+    for i in range(250 * 40):
+        if i % 5 == 0:
+            cmd.set_position_target(sp, ss.time_s)
+            got = bounded.check(*args, ss.time_s)
+            want = EventMonitor(ss.world).check(*args, ss.time_s)
+            assert got == want, (case, ss.time_s)
+            if want:
+                break
+        ss.step()
+    assert want and want[0].kind == kind and want[0].sysid == ss.learner.sysid
+    assert bounded.skipped > 0.5 * (i // 5)
