@@ -6,32 +6,24 @@ an environment step after the FDM itself; the position loop followed. The C port
 same arithmetic in the same order, so a compiled and a Python autopilot give bit-identical
 flights (``tests/test_inner_loop.py``); its ``advance`` also runs whole frames (inner loop,
 ESC writes, JSBSim's run) without returning to the interpreter. The module is compiled on
-first use with the system C compiler (``$CC``, else ``cc``) and the running Python's headers
-into the user cache folder, named by a hash of the source, flags and interpreter, built under
-a scratch name and renamed into place (parallel processes are safe). Where that fails,
+first use (``sim_bridge.native``: the system C compiler and the running Python's headers,
+into the user cache folder, by a hash of source, flags and interpreter). Where that fails,
 ``available()`` is False with the reason in ``unavailable_reason()``, and ``Autopilot`` falls
 back to the Python reference.
 """
 
 from __future__ import annotations
 
-import hashlib
-import importlib.machinery
-import importlib.util
 import os
-import shutil
 import subprocess
-import sys
-import sysconfig
-import tempfile
 from types import ModuleType
 
 from autopilot_emulator.control import AttitudeController, PositionController, RateController
 from autopilot_emulator.mixer import QuadXMixer
-from sim_bridge.cache import cache_dir
+from sim_bridge import native
 
 SOURCE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "inner_loop.c")
-CFLAGS = ("-O2", "-shared", "-fPIC", "-fno-fast-math", "-ffp-contract=off")
+CFLAGS = native.CFLAGS
 MODULE_NAME = "autopilot_emulator._inner_loop"
 
 _module: ModuleType | None = None
@@ -39,39 +31,12 @@ _error: str | None = None
 
 
 def _compiler() -> str | None:
-    return shutil.which(os.environ.get("CC") or "cc")
+    return native.compiler()
 
 
 def _build() -> str:
     """Path of the compiled module, compiling it if this source has not been built yet."""
-    with open(SOURCE, "rb") as f:
-        src = f.read()
-    cc = _compiler()
-    if cc is None:
-        raise RuntimeError("no C compiler (set CC or install cc/gcc)")
-    include = sysconfig.get_paths()["include"]
-    if not os.path.isfile(os.path.join(include, "Python.h")):
-        raise RuntimeError(f"no Python headers in {include} (install python3-dev)")
-    suffix = sysconfig.get_config_var("EXT_SUFFIX") or ".so"
-    key = b"\0".join([src, " ".join(CFLAGS).encode(), cc.encode(), sys.version.encode(),
-                      include.encode()])
-    digest = hashlib.sha256(key).hexdigest()[:16]
-    path = os.path.join(cache_dir(), f"counterdrone-inner-loop-{digest}{suffix}")
-    if os.path.isfile(path):
-        return path
-    fd, scratch = tempfile.mkstemp(prefix="counterdrone-inner-loop-", suffix=suffix,
-                                   dir=os.path.dirname(path))
-    os.close(fd)
-    try:
-        run = subprocess.run([cc, *CFLAGS, f"-I{include}", "-o", scratch, SOURCE, "-lm"],
-                             capture_output=True, text=True, timeout=120)
-        if run.returncode != 0:
-            raise RuntimeError(f"{cc} failed: {run.stderr.strip()[:500]}")
-        os.replace(scratch, path)
-    finally:
-        if os.path.exists(scratch):
-            os.unlink(scratch)
-    return path
+    return native.build(SOURCE, "counterdrone-inner-loop", CFLAGS)
 
 
 def load() -> ModuleType | None:
@@ -80,13 +45,7 @@ def load() -> ModuleType | None:
     if _module is not None or _error is not None:
         return _module
     try:
-        path = _build()
-        loader = importlib.machinery.ExtensionFileLoader(MODULE_NAME, path)
-        spec = importlib.util.spec_from_file_location(MODULE_NAME, path, loader=loader)
-        assert spec is not None
-        module = importlib.util.module_from_spec(spec)
-        loader.exec_module(module)
-        _module = module
+        _module = native.import_extension(_build(), MODULE_NAME)
     except (OSError, ImportError, RuntimeError, subprocess.SubprocessError) as exc:
         _error = str(exc)
     return _module

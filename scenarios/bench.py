@@ -4,13 +4,20 @@ For each environment: single-process env steps per second with random actions, t
 drones' bare FDM ceiling (JSBSim with fixed ESC commands, measured in the same run), the
 per-part breakdown (shares of profiled time by module), and the 2-process AsyncVectorEnv
 throughput. Figures are ratios within one run: the machines are shared and noisy.
+
+The single-process figures are measured on one core: the process (with any worker threads of
+its libraries, such as open3d's ray casting) is pinned to one CPU while they run
+(``single_process_cpus`` says how many it had; where CPU affinity cannot be set, all).
 """
 
 from __future__ import annotations
 
+import contextlib
 import cProfile
+import os
 import pstats
 import time
+from collections.abc import Iterator
 from typing import Any
 
 import gymnasium as gym
@@ -32,7 +39,7 @@ PARTS = {
                   "frames.py"),
     "mavlink": ("mavlink_endpoint.py", "mavlink_client.py", "pymavlink", "mavlink.py",
                 "v20", "tlog.py"),
-    "rendering": ("camera.py", "open3d", "RaycastingScene"),
+    "rendering": ("camera.py", "raster.py", "_raster", "open3d", "RaycastingScene"),
     "observation": ("observations.py", "cv2"),
     "reward": ("rewards.py",),
     "traffic_and_events": ("traffic.py", "events.py", "world.py"),
@@ -120,31 +127,54 @@ def _vector_steps_per_s(env_id: str, scenario: str, steps: int) -> float:
         vec.close()
 
 
+@contextlib.contextmanager
+def one_core() -> Iterator[int]:
+    """Pin this process (all its threads) to one of its CPUs; yields the CPUs it runs on."""
+    if not hasattr(os, "sched_setaffinity"):
+        yield os.cpu_count() or 1
+        return
+    allowed = os.sched_getaffinity(0)
+    try:
+        os.sched_setaffinity(0, {min(allowed)})
+    except OSError:
+        yield len(allowed)
+        return
+    try:
+        yield 1
+    finally:
+        os.sched_setaffinity(0, allowed)
+
+
 def bench(steps: int = 30, vector_steps: int = 20, only: list[str] | None = None
           ) -> dict[str, Any]:
-    out: dict[str, Any] = {"envs": {}, "steps_per_measure": steps,
-                           "per_frame": _inner_loop_cost()}
+    out: dict[str, Any] = {"envs": {}, "steps_per_measure": steps}
+    with one_core() as cpus:
+        out["single_process_cpus"] = cpus
+        out["per_frame"] = _inner_loop_cost()
     for name, (env_id, scenario) in BENCH_ENVS.items():
         if only and name not in only:
             continue
         env = _make(env_id, scenario)
-        _run(env, 3, 0)  # warm-up
-        t = time.perf_counter()
-        n = _run(env, steps, 1)
-        sps = n / (time.perf_counter() - t)
         unwrapped: Any = env.unwrapped
-        drones = len(unwrapped.ss.vehicles)
+        with one_core():
+            _run(env, 3, 0)  # warm-up
+            t = time.perf_counter()
+            n = _run(env, steps, 1)
+            sps = n / (time.perf_counter() - t)
+            drones = len(unwrapped.ss.vehicles)
+            fdm = _fdm_only_steps_per_s(drones, max(5, steps // 3))
+            breakdown = _breakdown(env, max(5, steps // 3))
         period = unwrapped.config.agent_period_s
-        fdm = _fdm_only_steps_per_s(drones, max(5, steps // 3))
         out["envs"][name] = {
             "env_id": env_id,
             "scenario": scenario,
             "drones": drones,
+            "renderer": unwrapped.ss.camera.renderer,
             "env_steps_per_s": sps,
             "realtime_factor": sps * period,
             "fdm_only_steps_per_s": fdm,
             "ratio_to_fdm_only": sps / fdm,
-            "breakdown": _breakdown(env, max(5, steps // 3)),
+            "breakdown": breakdown,
             "vector_2proc_steps_per_s": _vector_steps_per_s(env_id, scenario, vector_steps),
         }
         env.close()

@@ -1,4 +1,6 @@
-"""Pinhole cameras rendered by open3d ray casting (CPU, no display).
+"""Pinhole cameras rendered on the CPU, no display: by the compiled per-pixel ray test of
+``sim_bridge.raster`` (default) or by open3d ray casting (``renderer="open3d"``, and where no C
+compiler exists); both give the surface each pixel's ray meets first and its range.
 
 Camera frame: x right, y down, z forward (OpenCV). Mounted on the body (FRD) with an offset
 and a pitch; world frame NED. Depth is AirSim's DepthPerspective: metres along each pixel's
@@ -11,11 +13,14 @@ once in its body frame and only the rays that can reach a drone are cast against
 from __future__ import annotations
 
 import math
+import os
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
 import open3d as o3d
 
+from sim_bridge import raster
 from sim_bridge.frames import Quat
 from sim_bridge.world import COLOURS, World, as_tensor, drone_mesh
 
@@ -26,6 +31,8 @@ _LEVELS = 64
 """Shading levels of the RGB palette."""
 DRONE_BOUND_M = 0.4
 """Bounding-sphere radius of the drone mesh, m."""
+RENDERERS = ("auto", "raster", "open3d")
+_warned_fallback = False
 
 
 @dataclass(frozen=True)
@@ -109,8 +116,10 @@ class Frame:
 class PinholeCamera:
     """Intrinsics, extrinsics and rendering of one camera."""
 
-    def __init__(self, config: CameraConfig | None = None) -> None:
+    def __init__(self, config: CameraConfig | None = None, renderer: str = "auto") -> None:
         self.config = cfg = config or CameraConfig()
+        self.renderer = _choose_renderer(renderer)
+        """How the static world is rendered: ``raster`` or ``open3d``."""
         w, h = cfg.width, cfg.height
         self.fx = self.fy = (w / 2.0) / math.tan(math.radians(cfg.hfov_deg) / 2.0)
         self.cx, self.cy = w / 2.0, h / 2.0
@@ -194,22 +203,35 @@ class PinholeCamera:
         else:
             top, left, h, w = window
             rays, dirs_cam = self._window(top, left, h, w)
-        rays[:, :3] = t
-        dirs = rays[:, 3:]
-        np.matmul(dirs_cam, r_wc.T.astype(np.float32), out=dirs)
-        ans = world.scene.cast_rays(as_tensor(rays))
-        depth = ans["t_hit"].numpy()
-        gid = ans["geometry_ids"].numpy().astype(np.intp)
-        miss = gid == _INVALID_ID
-        cat = np.where(miss, -1, gid).astype(np.int16)
-        drone_idx = np.full(h * w, -1, np.int16)
-        lam = None
-        if rgb:
-            lam = np.abs(ans["primitive_normals"].numpy() @ self._to_sun)
+        r32 = r_wc.T.astype(np.float32)
+        lam = row = None
         palette, sky_row, drone_row0 = self._palette(world)
-        row = np.where(miss, sky_row, gid) if rgb else None
+        if self.renderer == "raster":
+            scene = world.raster_scene
+            depth, tri = scene.render(r_wc, t, self.fx, self.fy, self.cx, self.cy,
+                                      (top, left, h, w))
+            # Index -1 (no hit) reads the tables' last entry: sky.
+            cat = np.take(scene.geometry_ids_or_sky, tri)
+            if rgb:
+                lam = np.take(scene.lambert(self._to_sun), tri)
+                row = np.where(cat < 0, sky_row, cat).astype(np.intp)
+            dirs = None
+        else:
+            rays[:, :3] = t
+            dirs = rays[:, 3:]
+            np.matmul(dirs_cam, r32, out=dirs)
+            ans = world.scene.cast_rays(as_tensor(rays))
+            depth = ans["t_hit"].numpy()
+            gid = ans["geometry_ids"].numpy().astype(np.intp)
+            miss = gid == _INVALID_ID
+            cat = np.where(miss, -1, gid).astype(np.int16)
+            if rgb:
+                lam = np.abs(ans["primitive_normals"].numpy() @ self._to_sun)
+                row = np.where(miss, sky_row, gid)
+        drone_idx = np.full(h * w, -1, np.int16)
         for k, (dpos, dq) in enumerate(drones or ()):
-            hit = self._cast_drone(dpos, dq, t, r_wc, dirs, depth, (top, left, h, w))
+            hit = self._cast_drone(dpos, dq, t, r_wc, dirs_cam if dirs is None else dirs,
+                                   dirs is None, r32, depth, (top, left, h, w))
             if hit is None:
                 continue
             sel, th, normals_w, part = hit
@@ -220,11 +242,12 @@ class PinholeCamera:
                 assert lam is not None and row is not None
                 lam[sel] = np.abs(normals_w @ self._to_sun)
                 row[sel] = drone_row0 + part
-        depth = np.minimum(depth, cfg.max_range_m).astype(np.float32)
+        depth = np.minimum(depth, cfg.max_range_m).astype(np.float32, copy=False)
         image = None
         if rgb:
             assert lam is not None and row is not None
-            elev = np.clip(-dirs[:, 2], 0.0, 1.0)
+            down = dirs[:, 2] if dirs is not None else dirs_cam @ r32[:, 2]
+            elev = np.clip(-down, 0.0, 1.0)
             sky = cat == -1
             level = (np.where(sky, elev, lam) * (_LEVELS - 1) + 0.5).astype(np.intp)
             image = np.take(palette, row * _LEVELS + level, axis=0).reshape(h, w, 3)
@@ -255,7 +278,8 @@ class PinholeCamera:
         """
         key = id(world), len(world.meshes)
         if self._palette_key != key:
-            _ = world.scene
+            if len(world.geometry_colour) != len(world.meshes):
+                world.index_geometries()
             shape = _DroneShape.get()
             lv = np.linspace(0.0, 1.0, _LEVELS, dtype=np.float32)[:, None]
             rows = [c[None, :] * (0.45 + 0.55 * lv) for c in world.geometry_colour]
@@ -292,12 +316,13 @@ class PinholeCamera:
         return v0, u0, v1 - v0, u1 - u0
 
     def _cast_drone(self, dpos: tuple[float, float, float], dq: Quat, t: np.ndarray,
-                    r_wc: np.ndarray, dirs: np.ndarray, depth: np.ndarray,
-                    window: tuple[int, int, int, int]
+                    r_wc: np.ndarray, dirs: np.ndarray, camera_frame: bool, r32: np.ndarray,
+                    depth: np.ndarray, window: tuple[int, int, int, int]
                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
         """Pixels (of the rendered window) where a drone is the nearest surface: (pixel ids,
         range, world normals, drone part ids); only rays inside its projected bounding circle
-        are cast."""
+        are cast. ``dirs``: the window's ray directions, in the world frame or (with
+        ``camera_frame``) in the camera's, turned by ``r32`` here for the pixels cast only."""
         top, left, h, w = window
         win = self._drone_window(dpos, t, r_wc)
         if win is None:
@@ -311,7 +336,8 @@ class PinholeCamera:
         r_wb = _rot_from_quat(dq)
         rays = np.empty((len(idx), 6), np.float32)
         rays[:, :3] = (t - np.asarray(dpos)) @ r_wb
-        rays[:, 3:] = dirs[idx] @ r_wb
+        d = dirs[idx] @ r32 if camera_frame else dirs[idx]
+        rays[:, 3:] = d @ r_wb
         ans = _DroneShape.get().scene.cast_rays(as_tensor(rays))
         th = ans["t_hit"].numpy()
         closer = th < depth[idx]  # false for misses (inf)
@@ -320,3 +346,27 @@ class PinholeCamera:
         normals = ans["primitive_normals"].numpy()[closer] @ r_wb.T
         part = ans["geometry_ids"].numpy()[closer].astype(np.intp)
         return idx[closer], th[closer], normals, part
+
+
+def _choose_renderer(choice: str) -> str:
+    """Resolve ``auto`` (and the COUNTERDRONE_RENDERER override) to an available renderer."""
+    global _warned_fallback
+    if choice not in RENDERERS:
+        raise ValueError(f"renderer must be one of {RENDERERS}, got {choice!r}")
+    if choice == "auto":
+        choice = os.environ.get("COUNTERDRONE_RENDERER", "auto") or "auto"
+        if choice not in RENDERERS:
+            raise ValueError(f"COUNTERDRONE_RENDERER must be one of {RENDERERS}, got "
+                             f"{choice!r}")
+    if choice == "open3d":
+        return "open3d"
+    if raster.available():
+        return "raster"
+    if choice == "raster":
+        raise RuntimeError(f"compiled renderer unavailable: {raster.unavailable_reason()}")
+    if not _warned_fallback:
+        _warned_fallback = True
+        warnings.warn(f"compiled renderer unavailable ({raster.unavailable_reason()}); "
+                      "rendering by open3d ray casting, several times slower",
+                      RuntimeWarning, stacklevel=3)
+    return "open3d"

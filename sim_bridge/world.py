@@ -15,6 +15,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import open3d as o3d
 
+from sim_bridge.raster import RasterScene
+
 CATEGORIES = ("ground", "road", "house", "tree", "car", "pole", "cable")
 COLLIDABLE = ("house", "tree", "car", "pole", "cable")
 OBSTACLE_COUNT_CATEGORIES = ("house", "tree", "car", "pole", "cable")
@@ -132,6 +134,7 @@ class World:
 
     def __post_init__(self) -> None:
         self._scene: o3d.t.geometry.RaycastingScene | None = None
+        self._raster: RasterScene | None = None
         self._obstacle_scene: o3d.t.geometry.RaycastingScene | None = None
         self._obstacle_cats: list[str] = []
         self.geometry_category: list[str] = []
@@ -143,24 +146,36 @@ class World:
             raise ValueError(f"unknown category {category!r}")
         self.meshes.append(WorldMesh(category, colour or category, mesh))
         self._scene = None
+        self._raster = None
         self._obstacle_scene = None
+
+    def index_geometries(self) -> None:
+        """Category and colour by geometry id (the index in ``meshes``)."""
+        self.geometry_category = [wm.category for wm in self.meshes]
+        self.geometry_colour = np.array([COLOURS[wm.colour] for wm in self.meshes],
+                                        np.float32).reshape(-1, 3) / 255.0
 
     @property
     def scene(self) -> o3d.t.geometry.RaycastingScene:
         """The ray-casting scene of all static meshes (built on first use)."""
         if self._scene is None:
             scene = o3d.t.geometry.RaycastingScene()
-            cats: list[str] = []
-            cols: list[tuple[int, int, int]] = []
-            for wm in self.meshes:
+            for k, wm in enumerate(self.meshes):
                 gid = scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(wm.mesh))
-                assert gid == len(cats)
-                cats.append(wm.category)
-                cols.append(COLOURS[wm.colour])
-            self.geometry_category = cats
-            self.geometry_colour = np.array(cols, np.float32).reshape(-1, 3) / 255.0
+                assert gid == k
+            self.index_geometries()
             self._scene = scene
         return self._scene
+
+    @property
+    def raster_scene(self) -> RasterScene:
+        """The same meshes for the compiled renderer (built on first use); geometry ids as
+        in ``scene``."""
+        if self._raster is None:
+            self._raster = RasterScene([(np.asarray(wm.mesh.vertices),
+                                         np.asarray(wm.mesh.triangles)) for wm in self.meshes])
+            self.index_geometries()
+        return self._raster
 
     def obstacle_counts(self) -> dict[str, int]:
         return {c: self.counts.get(c, 0) for c in OBSTACLE_COUNT_CATEGORIES}

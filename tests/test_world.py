@@ -83,11 +83,12 @@ def test_other_drones_appear_at_their_current_pose():
     assert sky[2] > sky[0] and ground[1] > ground[2]  # blue sky, green grass
 
 
-def test_window_render_equals_the_crop_of_the_full_frame():
+@pytest.mark.parametrize("renderer", ["raster", "open3d"])
+def test_window_render_equals_the_crop_of_the_full_frame(renderer):
     """A window renders the full frame's rays there: every value identical, other drones
     included (also one cut by the window's edge), and a bad window is refused."""
     world = build_world(Geofence(), NeighbourhoodLayout(), 0)
-    cam = PinholeCamera()
+    cam = PinholeCamera(renderer=renderer)
     rng = np.random.default_rng(4)
     seen = 0
     for _ in range(40):
@@ -446,3 +447,60 @@ def test_quiet_bound_misses_no_event(case, velocity, kind):
         ss.step()
     assert want and want[0].kind == kind and want[0].sysid == ss.learner.sysid
     assert bounded.skipped > 0.5 * (i // 5)
+
+
+def test_compiled_renderer_agrees_with_open3d_ray_casting():
+    """The compiled renderer and open3d's ray caster, over 30 random poses in a dense suburb
+    with another drone in view: the same category at all but coplanar-overlap pixels (house
+    body and roof, crossing roads: the same category, another mesh), the same range to 1e-4
+    at all but 1e-4 of the pixels, and RGB shades within 3 levels at 99.9 % of them."""
+    world = build_world(Geofence(), NeighbourhoodLayout(rows=4, trees=50), 3)
+    fast, ref = PinholeCamera(renderer="raster"), PinholeCamera(renderer="open3d")
+    assert (fast.renderer, ref.renderer) == ("raster", "open3d")
+    rng = np.random.default_rng(0)
+    far_category = close = shade = total = 0
+    for _ in range(30):
+        pos = (rng.uniform(-60, 60), rng.uniform(-40, 40), -rng.uniform(0.5, 15))
+        q = quat_from_euler(rng.uniform(-0.4, 0.4), rng.uniform(-0.4, 0.4), rng.uniform(-3, 3))
+        drone = ((pos[0] + 4.0, pos[1], pos[2]), quat_from_euler(0, 0, 0.3))
+        a = fast.render(world, pos, q, [drone])
+        b = ref.render(world, pos, q, [drone])
+        cats = np.array([*world.geometry_category, "drone", "sky"])
+        name_a = cats[np.where(a.category == -2, -2, a.category)]
+        name_b = cats[np.where(b.category == -2, -2, b.category)]
+        far_category += int((name_a != name_b).sum())
+        close += int((np.abs(a.depth_m - b.depth_m) <= 1e-4 * b.depth_m).sum())
+        shade += int((np.abs(a.rgb.astype(int) - b.rgb.astype(int)).max(axis=2) <= 3).sum())
+        np.testing.assert_array_equal(a.drone_index, b.drone_index)
+        total += a.depth_m.size
+    assert far_category <= 1e-4 * total
+    assert close >= (1 - 1e-4) * total
+    assert shade >= 0.999 * total
+
+
+def test_renderer_choice_and_fallback(monkeypatch):
+    """``COUNTERDRONE_RENDERER`` picks open3d; without a compiler ``auto`` falls back to
+    open3d with one warning and ``raster`` refuses with the reason."""
+    import warnings
+
+    from sim_bridge import camera as camera_module
+    from sim_bridge import raster
+
+    monkeypatch.setenv("COUNTERDRONE_RENDERER", "open3d")
+    assert PinholeCamera().renderer == "open3d"
+    monkeypatch.setenv("COUNTERDRONE_RENDERER", "bogus")
+    with pytest.raises(ValueError, match="COUNTERDRONE_RENDERER"):
+        PinholeCamera()
+    monkeypatch.delenv("COUNTERDRONE_RENDERER")
+    with pytest.raises(ValueError, match="renderer must be one of"):
+        PinholeCamera(renderer="gpu")
+    monkeypatch.setattr(raster, "_module", None)
+    monkeypatch.setattr(raster, "_error", "no C compiler (set CC or install cc/gcc)")
+    monkeypatch.setattr(camera_module, "_warned_fallback", False)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        assert PinholeCamera().renderer == "open3d"
+        assert PinholeCamera().renderer == "open3d"
+    assert len([w for w in caught if "no C compiler" in str(w.message)]) == 1
+    with pytest.raises(RuntimeError, match="no C compiler"):
+        PinholeCamera(renderer="raster")

@@ -1,0 +1,70 @@
+"""C extensions of the project built on first use (the compiled control loop, the raster).
+
+Each is compiled with the system C compiler (``$CC``, else ``cc``) and the running Python's
+headers into the user cache folder, named by a hash of the source, flags and interpreter,
+built under a scratch name and renamed into place (parallel processes are safe). Where that
+fails the caller gets the reason and falls back to its Python or open3d path.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib.machinery
+import importlib.util
+import os
+import shutil
+import subprocess
+import sys
+import sysconfig
+import tempfile
+from types import ModuleType
+
+from sim_bridge.cache import cache_dir
+
+CFLAGS = ("-O2", "-shared", "-fPIC", "-fno-fast-math", "-ffp-contract=off")
+"""IEEE arithmetic: no -ffast-math, no contraction into FMA (results match to the bit)."""
+
+
+def compiler() -> str | None:
+    return shutil.which(os.environ.get("CC") or "cc")
+
+
+def build(source: str, stem: str, cflags: tuple[str, ...] = CFLAGS) -> str:
+    """Path of the compiled ``source``, compiling it if this source has not been built yet;
+    RuntimeError with the reason when it cannot be."""
+    with open(source, "rb") as f:
+        src = f.read()
+    cc = compiler()
+    if cc is None:
+        raise RuntimeError("no C compiler (set CC or install cc/gcc)")
+    include = sysconfig.get_paths()["include"]
+    if not os.path.isfile(os.path.join(include, "Python.h")):
+        raise RuntimeError(f"no Python headers in {include} (install python3-dev)")
+    suffix = sysconfig.get_config_var("EXT_SUFFIX") or ".so"
+    key = b"\0".join([src, " ".join(cflags).encode(), cc.encode(), sys.version.encode(),
+                      include.encode()])
+    digest = hashlib.sha256(key).hexdigest()[:16]
+    path = os.path.join(cache_dir(), f"{stem}-{digest}{suffix}")
+    if os.path.isfile(path):
+        return path
+    fd, scratch = tempfile.mkstemp(prefix=f"{stem}-", suffix=suffix, dir=os.path.dirname(path))
+    os.close(fd)
+    try:
+        run = subprocess.run([cc, *cflags, f"-I{include}", "-o", scratch, source, "-lm"],
+                             capture_output=True, text=True, timeout=120)
+        if run.returncode != 0:
+            raise RuntimeError(f"{cc} failed: {run.stderr.strip()[:500]}")
+        os.replace(scratch, path)
+    finally:
+        if os.path.exists(scratch):
+            os.unlink(scratch)
+    return path
+
+
+def import_extension(path: str, module_name: str) -> ModuleType:
+    loader = importlib.machinery.ExtensionFileLoader(module_name, path)
+    spec = importlib.util.spec_from_file_location(module_name, path, loader=loader)
+    assert spec is not None
+    module = importlib.util.module_from_spec(spec)
+    loader.exec_module(module)
+    return module

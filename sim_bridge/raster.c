@@ -1,0 +1,183 @@
+/* Depth rendering of the static world by per-pixel ray tests over projected triangles.
+ *
+ * For each triangle the pixels its projection can cover (its bounding box, after clipping the
+ * triangle to the space in front of the camera) are tested with the ray through each pixel
+ * centre, as a ray caster does: the ray meets the triangle when the three triple products of
+ * the ray with the triangle's edge planes through the camera agree in sign, at the distance
+ * where it meets the triangle's plane. The nearest hit per pixel wins. The result is what
+ * casting one ray per pixel gives (sim_bridge/camera.py's open3d path, in float32 there), at a
+ * small fraction of the cost on one core: most of the world lies outside the view and is
+ * rejected per triangle.
+ *
+ * Coordinates: camera frame x right, y down, z forward (OpenCV); pixel (col, row) of the full
+ * image has its centre at u = col + 0.5, v = row + 0.5.
+ */
+
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+#include <math.h>
+
+#define NEAR 1e-4
+
+typedef struct {
+    double x, y, z;
+} V3;
+
+static V3 sub(V3 a, V3 b) { return (V3){a.x - b.x, a.y - b.y, a.z - b.z}; }
+static V3 cross(V3 a, V3 b) {
+    return (V3){a.y * b.z - a.z * b.y, a.z * b.x - a.x * b.z, a.x * b.y - a.y * b.x};
+}
+static double dot(V3 a, V3 b) { return a.x * b.x + a.y * b.y + a.z * b.z; }
+
+/* Clip polygon p (n vertices) to z >= NEAR; returns the new count (<= n + 1). */
+static int clip_near(const V3 *p, int n, V3 *out) {
+    int m = 0;
+    for (int i = 0; i < n; i++) {
+        V3 a = p[i], b = p[(i + 1) % n];
+        int ain = a.z >= NEAR, bin = b.z >= NEAR;
+        if (ain) out[m++] = a;
+        if (ain != bin) {
+            double s = (NEAR - a.z) / (b.z - a.z);
+            out[m++] = (V3){a.x + (b.x - a.x) * s, a.y + (b.y - a.y) * s, NEAR};
+        }
+    }
+    return m;
+}
+
+/* rasterize(vertices, triangles, r_wc, t, fx, fy, cx, cy, top, left, height, width,
+ *           depth_out, tri_out)
+ *   vertices: float64 (Nv, 3) world NED; triangles: int32 (Nt, 3);
+ *   r_wc: 9 floats, world-from-camera rotation row-major; t: camera position (3 floats);
+ *   depth_out: float32 (height * width), the range along each pixel's ray (inf: no hit);
+ *   tri_out: int32 (height * width), the triangle hit (-1: none). */
+static PyObject *rasterize(PyObject *module, PyObject *args) {
+    Py_buffer vb, tb, db, ob;
+    double r[9], t[3], fx, fy, cx, cy;
+    int top, left, h, w;
+    if (!PyArg_ParseTuple(args, "y*y*(ddddddddd)(ddd)ddddiiiiw*w*", &vb, &tb, &r[0], &r[1],
+                          &r[2], &r[3], &r[4], &r[5], &r[6], &r[7], &r[8], &t[0], &t[1], &t[2],
+                          &fx, &fy, &cx, &cy, &top, &left, &h, &w, &db, &ob))
+        return NULL;
+    PyObject *result = NULL;
+    V3 *cam = NULL;
+    double *xs = NULL, *ys = NULL;
+    Py_ssize_t nv = vb.len / (Py_ssize_t)(3 * sizeof(double));
+    Py_ssize_t nt = tb.len / (Py_ssize_t)(3 * sizeof(int));
+    if (vb.len != nv * 3 * (Py_ssize_t)sizeof(double) ||
+        tb.len != nt * 3 * (Py_ssize_t)sizeof(int) || h < 1 || w < 1 ||
+        db.len != (Py_ssize_t)h * w * (Py_ssize_t)sizeof(float) ||
+        ob.len != (Py_ssize_t)h * w * (Py_ssize_t)sizeof(int) || !(fx > 0.0) || !(fy > 0.0)) {
+        PyErr_SetString(PyExc_ValueError, "rasterize: buffer sizes do not match");
+        goto done;
+    }
+    const double *vin = (const double *)vb.buf;
+    const int *tri = (const int *)tb.buf;
+    float *depth = (float *)db.buf;
+    int *hit = (int *)ob.buf;
+    cam = PyMem_Malloc(sizeof(V3) * (size_t)(nv > 0 ? nv : 1));
+    xs = PyMem_Malloc(sizeof(double) * (size_t)w);
+    ys = PyMem_Malloc(sizeof(double) * (size_t)h);
+    if (cam == NULL || xs == NULL || ys == NULL) {
+        PyErr_NoMemory();
+        goto done;
+    }
+    for (Py_ssize_t i = 0; i < nv; i++) {
+        double dx = vin[3 * i] - t[0], dy = vin[3 * i + 1] - t[1], dz = vin[3 * i + 2] - t[2];
+        cam[i] = (V3){r[0] * dx + r[3] * dy + r[6] * dz, r[1] * dx + r[4] * dy + r[7] * dz,
+                      r[2] * dx + r[5] * dy + r[8] * dz};
+    }
+    for (int c = 0; c < w; c++) xs[c] = (left + c + 0.5 - cx) / fx;
+    for (int k = 0; k < h; k++) ys[k] = (top + k + 0.5 - cy) / fy;
+    for (Py_ssize_t i = 0; i < (Py_ssize_t)h * w; i++) {
+        depth[i] = INFINITY;
+        hit[i] = -1;
+    }
+    /* The view frustum of the window: x / z within [x0, x1], y / z within [y0, y1]. */
+    double x0 = (left - cx) / fx, x1 = (left + w - cx) / fx;
+    double y0 = (top - cy) / fy, y1 = (top + h - cy) / fy;
+    for (Py_ssize_t k = 0; k < nt; k++) {
+        int ia = tri[3 * k], ib = tri[3 * k + 1], ic = tri[3 * k + 2];
+        if (ia < 0 || ib < 0 || ic < 0 || ia >= nv || ib >= nv || ic >= nv) {
+            PyErr_SetString(PyExc_ValueError, "rasterize: triangle index out of range");
+            goto done;
+        }
+        V3 a = cam[ia], b = cam[ib], c = cam[ic];
+        if (a.z < NEAR && b.z < NEAR && c.z < NEAR) continue;
+        if (a.x > x1 * a.z && b.x > x1 * b.z && c.x > x1 * c.z) continue;
+        if (a.x < x0 * a.z && b.x < x0 * b.z && c.x < x0 * c.z) continue;
+        if (a.y > y1 * a.z && b.y > y1 * b.z && c.y > y1 * c.z) continue;
+        if (a.y < y0 * a.z && b.y < y0 * b.z && c.y < y0 * c.z) continue;
+        V3 poly[3] = {a, b, c}, clipped[4];
+        int m = clip_near(poly, 3, clipped);
+        if (m < 3) continue;
+        double umin = INFINITY, umax = -INFINITY, vmin = INFINITY, vmax = -INFINITY;
+        for (int j = 0; j < m; j++) {
+            double u = fx * clipped[j].x / clipped[j].z + cx;
+            double v = fy * clipped[j].y / clipped[j].z + cy;
+            umin = u < umin ? u : umin;
+            umax = u > umax ? u : umax;
+            vmin = v < vmin ? v : vmin;
+            vmax = v > vmax ? v : vmax;
+        }
+        /* Pixel centres col + 0.5 within [umin, umax], inside the window. */
+        double cl = ceil(umin - 0.5), ch = floor(umax - 0.5);
+        double rl = ceil(vmin - 0.5), rh = floor(vmax - 0.5);
+        int c0 = cl < left ? left : (int)cl, c1 = ch > left + w - 1 ? left + w - 1 : (int)ch;
+        int r0 = rl < top ? top : (int)rl, r1 = rh > top + h - 1 ? top + h - 1 : (int)rh;
+        if (c0 > c1 || r0 > r1) continue;
+        /* Edge planes through the camera and the triangle's plane. */
+        V3 eab = cross(a, b), ebc = cross(b, c), eca = cross(c, a);
+        V3 n = cross(sub(b, a), sub(c, a));
+        double d = dot(n, a);
+        if (d == 0.0) continue; /* the camera lies in the triangle's plane: seen edge-on */
+        for (int row = r0; row <= r1; row++) {
+            double yn = ys[row - top];
+            /* Parts of the products constant along the row. */
+            double ab0 = eab.y * yn + eab.z, bc0 = ebc.y * yn + ebc.z, ca0 = eca.y * yn + eca.z;
+            double nr0 = n.y * yn + n.z;
+            int base = (row - top) * w - left;
+            for (int col = c0; col <= c1; col++) {
+                double xn = xs[col - left];
+                double s0 = eab.x * xn + ab0, s1 = ebc.x * xn + bc0, s2 = eca.x * xn + ca0;
+                if (!((s0 >= 0.0 && s1 >= 0.0 && s2 >= 0.0) ||
+                      (s0 <= 0.0 && s1 <= 0.0 && s2 <= 0.0)))
+                    continue;
+                double nr = n.x * xn + nr0;
+                if (nr == 0.0) continue;
+                double s = d / nr; /* the hit is s * (xn, yn, 1) */
+                if (!(s > 0.0)) continue;
+                float range = (float)(s * sqrt(xn * xn + yn * yn + 1.0));
+                int p = base + col;
+                if (range < depth[p]) {
+                    depth[p] = range;
+                    hit[p] = (int)k;
+                }
+            }
+        }
+    }
+    result = Py_None;
+    Py_INCREF(result);
+done:
+    PyMem_Free(cam);
+    PyMem_Free(xs);
+    PyMem_Free(ys);
+    PyBuffer_Release(&vb);
+    PyBuffer_Release(&tb);
+    PyBuffer_Release(&db);
+    PyBuffer_Release(&ob);
+    return result;
+}
+
+static PyMethodDef module_methods[] = {
+    {"rasterize", rasterize, METH_VARARGS,
+     "rasterize(vertices, triangles, r_wc, t, fx, fy, cx, cy, top, left, height, width, "
+     "depth_out, tri_out): nearest triangle and range along each pixel's ray"},
+    {NULL, NULL, 0, NULL},
+};
+
+static struct PyModuleDef module_def = {
+    PyModuleDef_HEAD_INIT, "_raster", "Depth rendering of triangle meshes, compiled.", -1,
+    module_methods,
+};
+
+PyMODINIT_FUNC PyInit__raster(void) { return PyModule_Create(&module_def); }
