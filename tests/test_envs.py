@@ -320,3 +320,26 @@ def test_counter2d_detected_flag_sees_the_full_frame(alt_m, in_crop):
     assert ((rows >= top) & (rows < top + env.config.crop_height)).any() == in_crop
     assert info["detected"]
     assert env._frame.depth_m.shape == (env.config.crop_height, env.config.crop_width)
+
+
+def test_bench_reports_every_figure_on_one_core():
+    """``counterdrone bench --json`` fields (a 3-step run: shapes, not speeds): per env the
+    throughput, its FDM-only ceiling and ratio, the breakdown shares summing to 1; the
+    single-process figures measured on one pinned CPU, the affinity restored afterwards."""
+    import os
+
+    from scenarios.bench import bench
+
+    before = os.sched_getaffinity(0)
+    out = bench(steps=3, vector_steps=0, only=["Counter2D"])
+    assert os.sched_getaffinity(0) == before
+    assert out["single_process_cpus"] == 1
+    e = out["envs"]["Counter2D"]
+    assert set(out["envs"]) == {"Counter2D"} and e["drones"] == 2
+    assert e["env_steps_per_s"] > 0 and e["fdm_only_steps_per_s"] > 0
+    assert e["ratio_to_fdm_only"] == pytest.approx(e["env_steps_per_s"] / e["fdm_only_steps_per_s"])
+    assert e["realtime_factor"] == pytest.approx(e["env_steps_per_s"])  # 1 s agent period
+    assert set(e["breakdown"]) >= {"physics", "autopilot", "mavlink", "rendering",
+                                   "observation", "reward"}
+    assert sum(e["breakdown"].values()) == pytest.approx(1.0)
+    assert e["renderer"] in ("raster", "open3d")
