@@ -7,7 +7,8 @@ The env is built by a factory (``make_env(scenario) -> gymnasium.Env``) so the C
 Run folder (see ``agents.checkpoint``): ``config.json``; ``metrics.csv`` one row per episode
 (episode, step, return, steps, outcome, crash_category, epsilon, wall_time_s);
 ``rewards.csv`` one row per env step (step, episode, reward); ``evaluations.csv`` one row per
-greedy evaluation; ``checkpoints/last.pt`` + ``replay-STEP.npz`` (written at episode ends, so a
+greedy evaluation; with ``tensorboard`` the same figures and the losses under
+``tensorboard/``; ``checkpoints/last.pt`` + ``replay-STEP.npz`` (written at episode ends, so a
 killed run resumes exactly: same seed, same result) and ``checkpoints/best.pt``.
 
 Episode ``i`` of training resets the env with seed ``seed * 1_000_003 + i``; evaluation episode
@@ -92,6 +93,10 @@ class TrainConfig:
     """Outcomes that count as success."""
     progress: bool = True
     """Show a tqdm progress bar."""
+    tensorboard: bool = False
+    """Also log scalars for TensorBoard into RUN/tensorboard (needs the tensorboard package:
+    ``pip install 'counterdrone[tensorboard]'``): per episode return, steps, success over the
+    last 100 and epsilon; per evaluation success, mean return and steps; the loss terms."""
     torch_threads: int = 1
     """torch CPU threads (ours: 1; on the 2-core dev machine 2 threads made a step 8x slower)."""
     network: NetworkConfig = field(default_factory=NetworkConfig)
@@ -327,6 +332,31 @@ def _transfer_demonstrations(config: TrainConfig) -> Transitions | None:
     return kept
 
 
+TENSORBOARD_DIR = "tensorboard"
+TENSORBOARD_LOSS_EVERY = 100
+"""Gradient steps between logged loss values."""
+
+
+class TensorBoardLog:
+    """Scalars of a run for TensorBoard (torch's SummaryWriter). A resumed run purges events
+    after the step it resumes from, as the CSV logs are cut there."""
+
+    def __init__(self, folder: Path, step: int) -> None:
+        try:
+            from torch.utils.tensorboard import SummaryWriter
+        except ImportError as exc:
+            raise RuntimeError("--tensorboard needs the tensorboard package (pip install "
+                               f"'counterdrone[tensorboard]' or tensorboard): {exc}") from None
+        self._writer = SummaryWriter(log_dir=str(folder), purge_step=step if step else None)
+
+    def scalars(self, step: int, values: Mapping[str, float]) -> None:
+        for tag, value in values.items():
+            self._writer.add_scalar(tag, float(value), step)
+
+    def close(self) -> None:
+        self._writer.close()
+
+
 def train(
     make_env: Callable[[], gym.Env],
     config: TrainConfig,
@@ -345,7 +375,8 @@ def train(
     ckpt_dir = out / CHECKPOINT_DIR
     last_path, best_path = ckpt_dir / LAST, ckpt_dir / BEST
     resume = last_path.is_file()
-    requested = config_to_dict(dataclasses.replace(config, total_steps=0, progress=False))
+    requested = config_to_dict(dataclasses.replace(config, total_steps=0, progress=False,
+                                                   tensorboard=False))
     if resume:
         payload = load_checkpoint(last_path)
         if payload["requested"] != requested:
@@ -354,6 +385,7 @@ def train(
             config_from_dict(TrainConfig, payload["config"]),
             total_steps=config.total_steps,
             progress=config.progress,
+            tensorboard=config.tensorboard,
         )
         demos = None
     else:
@@ -420,6 +452,8 @@ def train(
             memory.add_demonstrations(demos)
             pretrain(agent, memory, config.pretrain_steps, rng)
 
+    board = TensorBoardLog(out / TENSORBOARD_DIR, step) if config.tensorboard else None
+
     def elapsed() -> float:
         return wall_offset + time.monotonic() - start_wall
 
@@ -435,6 +469,10 @@ def train(
         row = (step, episode, result["success_rate"], result["mean_return"], result["mean_steps"])
         with open(evals_path, "a", newline="") as fh:
             fh.write(_csv_rows([row]))
+        if board is not None:
+            board.scalars(step, {"eval/success_rate": result["success_rate"],
+                                 "eval/mean_return": result["mean_return"],
+                                 "eval/mean_steps": result["mean_steps"]})
         score = (float(result["success_rate"]), float(result["mean_return"]))
         if score > best_score:
             best_score, best_eval = score, result
@@ -509,7 +547,10 @@ def train(
                     and step % config.train_interval == 0
                     and len(memory) >= batch_size
                 ):
-                    agent.learn(memory, rng, step)
+                    stats = agent.learn(memory, rng, step)
+                    if board is not None and step % TENSORBOARD_LOSS_EVERY == 0:
+                        board.scalars(step, {f"loss/{k}": getattr(stats, k) for k in (
+                            "loss", "td_loss", "n_step_loss", "margin_loss", "l2_loss")})
                 if bar is not None:
                     bar.update(1)
                 if callback is not None:
@@ -530,6 +571,11 @@ def train(
                 fh.write(_csv_rows([row]))
             with open(rewards_path, "a", newline="") as fh:
                 fh.write(_csv_rows([(s, e, f"{r:.6g}") for s, e, r in ep_rewards]))
+            if board is not None:
+                board.scalars(step, {"episode/return": ep_return, "episode/steps": ep_steps,
+                                     "episode/success_rate_100": sum(recent) / len(recent),
+                                     "episode/epsilon": epsilon,
+                                     "episode/caught": float(outcome in config.success_outcomes)})
             episode += 1
             if bar is not None:
                 bar.set_postfix(
@@ -549,6 +595,8 @@ def train(
     finally:
         if bar is not None:
             bar.close()
+        if board is not None:
+            board.close()
         env.close()
         if eval_env is not None:
             eval_env.close()

@@ -223,6 +223,47 @@ def test_killed_run_resumes_to_the_same_result(
         train(GridChaseEnv, small_config(400, seed=4), out)
 
 
+def test_tensorboard_scalars_match_the_csv_logs(tmp_path: Path) -> None:
+    """With ``tensorboard`` the run writes event files whose per-episode returns and
+    evaluation figures are those of metrics.csv and evaluations.csv; resuming with it on
+    (the run was started without) is allowed and the figures continue."""
+    pytest.importorskip("tensorboard")
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    out = tmp_path / "run"
+    train(GridChaseEnv, small_config(300, total_steps=200), out)
+    train(GridChaseEnv, small_config(300, tensorboard=True), out)  # resumes at 200
+    acc = EventAccumulator(str(out / "tensorboard"))
+    acc.Reload()
+    tags = set(acc.Tags()["scalars"])
+    assert {"episode/return", "episode/steps", "episode/success_rate_100", "episode/epsilon",
+            "eval/success_rate", "eval/mean_return", "loss/loss", "loss/td_loss"} <= tags
+    metrics = [r for r in _rows(out / "metrics.csv") if int(r["step"]) > 200]
+    logged = acc.Scalars("episode/return")
+    assert [e.step for e in logged] == [int(r["step"]) for r in metrics]
+    assert [e.value for e in logged] == pytest.approx([float(r["return"]) for r in metrics],
+                                                      rel=1e-5)
+    evals = [r for r in _rows(out / "evaluations.csv") if int(r["step"]) > 200]
+    assert [e.value for e in acc.Scalars("eval/success_rate")] == pytest.approx(
+        [float(r["success_rate"]) for r in evals])
+
+
+def test_tensorboard_missing_is_a_clear_error(tmp_path: Path,
+                                              monkeypatch: pytest.MonkeyPatch) -> None:
+    import builtins
+
+    real_import = builtins.__import__
+
+    def no_tensorboard(name: str, *args: Any, **kw: Any) -> Any:
+        if name.startswith("torch.utils.tensorboard"):
+            raise ImportError("No module named 'tensorboard'")
+        return real_import(name, *args, **kw)
+
+    monkeypatch.setattr(builtins, "__import__", no_tensorboard)
+    with pytest.raises(RuntimeError, match="needs the tensorboard package"):
+        train(GridChaseEnv, small_config(50, tensorboard=True), tmp_path / "run")
+
+
 def test_cli_entry_points(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "cli"
     argv = [
