@@ -443,11 +443,27 @@ class Endpoint:
         """Read, decode and handle everything that arrived on every link; returns the count
         of messages handled."""
         self._now = now
+        links = self.links
+        if len(links) == 1:
+            # The common case at 50 Hz, kept cheap: one link, nothing arrived, nothing to say.
+            data = links[0].transport.read()
+            if not data:
+                rej = self.rejected
+                if self.commander.statustext or self._statustext or \
+                        rej.total != rej.reported_total:
+                    self._drain_statustext(now)
+                return 0
+            first: bytes | None = data
+        else:
+            first = None
         handled = 0
-        for link in self.links:
+        for link in links:
             read = link.transport.read
-            data = read()
-            if not data:  # the common case at 50 Hz: nothing arrived
+            if first is not None:
+                data, first = first, None
+            else:
+                data = read()
+            if not data:  # nothing arrived
                 continue
             link.now = now
             for _ in range(MAX_CHUNKS_PER_POLL):
@@ -797,13 +813,33 @@ class Endpoint:
         self.next_telemetry_s = next_any * 1e-6 - 1e-7
 
     def send_now(self, names: Iterable[str], now: float, link: Link | None = None) -> None:
-        """Send the named streams once, now (a training client's snapshot)."""
+        """Send the named streams once, now (a training client's snapshot), as one datagram
+        per link (the tlog records each message)."""
         for lk in [link] if link is not None else self.links:
             lk.now = now
+            frames: list[bytes] = []
             for name in names:
                 msg = self._build(lk, name, now)
-                if msg is not None:
+                if msg is None:
+                    continue
+                buf = wire.encode(lk.codec, msg)
+                if buf is None:  # pymavlink sends it: what came before goes first
+                    self._flush(lk, frames)
                     self._send(lk, msg)
+                    continue
+                frames.append(buf)
+                lk.stats.sent += 1
+            self._flush(lk, frames)
+
+    @staticmethod
+    def _flush(link: Link, frames: list[bytes]) -> None:
+        if not frames:
+            return
+        link.transport.write(b"".join(frames))
+        if link.tlog is not None:
+            for buf in frames:
+                link.tlog.record(link.now, buf)
+        frames.clear()
 
     # -- message builders ------------------------------------------------------------------------
     def _build(self, link: Link, name: str, now: float) -> Any:

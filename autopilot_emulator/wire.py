@@ -79,14 +79,26 @@ def pack(codec: Any, msg: Any) -> bytes | None:
 
 def send(codec: Any, msg: Any, force_mavlink1: bool = False) -> None:
     """``codec.send(msg)``, through ``pack`` where it can."""
-    buf = None if force_mavlink1 or codec.send_callback is not None else pack(codec, msg)
+    buf = None if force_mavlink1 or codec.send_callback is not None else encode(codec, msg)
     if buf is None:
         codec.send(msg, force_mavlink1=force_mavlink1)
         return
     codec.file.write(buf)
+
+
+def encode(codec: Any, msg: Any) -> bytes | None:
+    """The frame ``codec.send(msg)`` would write, with the codec counted as if it had been
+    sent (sequence, counters), for a caller that writes several frames as one datagram; None
+    (nothing counted) where pymavlink must send it itself."""
+    if codec.send_callback is not None:
+        return None
+    buf = pack(codec, msg)
+    if buf is None:
+        return None
     codec.seq = (codec.seq + 1) % 256
     codec.total_packets_sent += 1
     codec.total_bytes_sent += len(buf)
+    return buf
 
 
 # Per message id: (class, crc_extra, unpacker, fields) for decoding, where fields gives each

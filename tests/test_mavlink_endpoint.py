@@ -372,3 +372,31 @@ def test_statustext_chunks() -> None:
     assert _statustext_chunks("x" * 100) == [b"x" * 50, b"x" * 50, b""]
     assert _statustext_chunks("y" * 120) == [b"y" * 50, b"y" * 50, b"y" * 20]
     assert sum(map(len, _statustext_chunks("z" * 1000))) == 200
+
+
+def test_snapshot_is_one_datagram_of_whole_frames_each_in_the_tlog(tmp_path) -> None:  # noqa: ANN001
+    """``send_now`` puts a training snapshot on the link as one datagram: pymavlink parses it
+    into the four messages in order with consecutive sequence numbers; the tlog holds one
+    record per message, as for any other send."""
+    import io
+
+    from pymavlink.dialects.v20 import common as mavlink
+
+    from autopilot_emulator.tlog import TlogWriter, read_records
+
+    rig = Rig()
+    path = tmp_path / "snap.tlog"
+    rig.link.tlog = TlogWriter.create(path)
+    names = ["HEARTBEAT", "EXTENDED_SYS_STATE", "LOCAL_POSITION_NED", "ATTITUDE_QUATERNION"]
+    rig.mem.client.inbox.clear()
+    rig.ep.send_now(names, rig.sim.time_s)
+    raw = rig.mem.client.read()
+    assert rig.mem.client.read() == b""  # one datagram
+    ref = mavlink.MAVLink(io.BytesIO(), 255, 190)
+    msgs = ref.parse_buffer(raw)
+    assert [m.get_type() for m in msgs] == names
+    seqs = [m.get_seq() for m in msgs]
+    assert seqs == [(seqs[0] + k) % 256 for k in range(4)]
+    rig.link.tlog.close()
+    records = read_records(path)
+    assert [bytes(m.get_msgbuf()) for m in msgs] == [frame for _, frame in records]

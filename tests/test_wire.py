@@ -77,6 +77,10 @@ def _same_message(a: Any, b: Any) -> None:
     assert a.get_crc() == b.get_crc()
     assert vars(a.get_header()) == vars(b.get_header())
     assert a.get_signed() == b.get_signed()
+    # Every attribute (the decoder builds messages without their constructor).
+    va, vb = dict(vars(a)), dict(vars(b))
+    assert va.pop("_header").__dict__ == vb.pop("_header").__dict__
+    assert repr(sorted(va.items())) == repr(sorted(vb.items()))
 
 
 @pytest.mark.parametrize("zero_tail", [False, True])
