@@ -198,9 +198,10 @@ def _cmd_baseline(args: argparse.Namespace) -> int:
     result = evaluate_pilot(env, pilot, args.episodes, args.seed)
     if not args.json:
         t = result["time_to_catch_s"]
+        times = "/".join("-" if t[k] is None else f"{t[k]:.2f}"
+                         for k in ("best", "median", "worst"))
         print(f"{args.pilot} on {scenario.name}: success {result['success_rate']:.0%} over "
-              f"{args.episodes} episodes; time to catch best/median/worst "
-              f"{t['best']}/{t['median']}/{t['worst']} s")
+              f"{args.episodes} episodes; time to catch best/median/worst {times} s")
         print(f"outcomes {result['outcomes']}  crash categories {result['crash_categories']}")
     emit_json(result, print_it=args.json)
     return 0

@@ -101,5 +101,10 @@ def demo(scenario: str, episodes: int, out_dir: Path, speed: float,
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     tc = summary["time_to_catch_s"]
     print(f"success {summary['success_rate']:.0%}; time to catch best/median/worst "
-          f"{tc['best']}/{tc['median']}/{tc['worst']} s; tlogs in {out_dir / 'tlogs'}/")
+          f"{_seconds(tc['best'])}/{_seconds(tc['median'])}/{_seconds(tc['worst'])} s; "
+          f"tlogs in {out_dir / 'tlogs'}/")
     return summary
+
+
+def _seconds(t: float | None) -> str:
+    return "-" if t is None else f"{t:.2f}"
