@@ -225,6 +225,31 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_transfer_metrics(args: argparse.Namespace) -> int:
+    from agents.tl_metrics import compare
+
+    try:
+        out = compare(args.scratch, args.transfer, args.window, args.threshold, args.success)
+    except (FileNotFoundError, ValueError) as exc:
+        raise SystemExit(f"counterdrone transfer-metrics: {exc}") from None
+    if not args.json:
+        a, b = out["scratch"], out["transfer"]
+        print(f"{'':34s}{'scratch':>14s}{'transfer':>14s}")
+        for key in ("first_curve_point", "first_eval_mean_return", "time_to_threshold_steps",
+                    "eval_time_to_success_steps", "last_curve_point", "crashed_episodes",
+                    "episodes"):
+            print(f"{key:34s}{_fmt(a[key]):>14s}{_fmt(b[key]):>14s}")
+        print(f"jump-start (curve / first eval): {_fmt(out['jump_start_curve'])} / "
+              f"{_fmt(out['jump_start_first_eval'])}; time to threshold shorter: "
+              f"{out['time_to_threshold_shorter']}")
+    emit_json(out, print_it=args.json)
+    return 0
+
+
+def _fmt(v: object) -> str:
+    return "-" if v is None else (f"{v:.1f}" if isinstance(v, float) else str(v))
+
+
 def _cmd_demo(args: argparse.Namespace) -> int:
     from scenarios.demo import demo
 
@@ -383,6 +408,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print one JSON object as last line")
     p.set_defaults(func=_cmd_demo)
 
+    p = sub.add_parser("transfer-metrics",
+                       help="jump-start, time to threshold, asymptote of a transfer run")
+    p.add_argument("scratch", help="run folder trained from scratch")
+    p.add_argument("transfer", help="run folder started by transfer")
+    p.add_argument("--window", type=int, default=20,
+                   help="episodes in the training curve's moving mean (default 20)")
+    p.add_argument("--threshold", type=float, default=100.0,
+                   help="training-curve level of the time to threshold (default 100)")
+    p.add_argument("--success", type=float, default=0.8,
+                   help="evaluation success rate of the evaluation time to threshold")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=_cmd_transfer_metrics)
     p = sub.add_parser("scenarios", help="list the scenario presets")
     p.add_argument("--json", action="store_true", help="print one JSON object as last line")
     p.set_defaults(func=_cmd_scenarios)
