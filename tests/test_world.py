@@ -451,6 +451,8 @@ def test_quiet_bound_misses_no_event(case, velocity, kind):
 
 def test_compiled_renderer_agrees_with_open3d_ray_casting():
     """The compiled renderer and open3d's ray caster, over 30 random poses in a dense suburb
+    and four extreme ones (looking straight down and up, rolled 80 deg, facing a house from
+    just outside its footprint),
     with another drone in view: the same category at all but coplanar-overlap pixels (house
     body and roof, crossing roads: the same category, another mesh), the same range to 1e-4
     at all but 1e-4 of the pixels, and RGB shades within 3 levels at 99.9 % of them."""
@@ -459,9 +461,18 @@ def test_compiled_renderer_agrees_with_open3d_ray_casting():
     assert (fast.renderer, ref.renderer) == ("raster", "open3d")
     rng = np.random.default_rng(0)
     far_category = close = shade = total = 0
-    for _ in range(30):
+    house = next(fp for fp in world.footprints if fp[0] == "house")
+    special = [  # straight down, straight up, rolled on its side, facing a house up close
+        ((0.0, 0.0, -6.0), quat_from_euler(0.0, -1.5, 0.3)),
+        ((5.0, -3.0, -2.0), quat_from_euler(0.0, 1.5, 0.0)),
+        ((-8.0, 2.0, -3.0), quat_from_euler(1.4, 0.2, 2.0)),
+        ((house[1] - house[3] - 0.3, house[2], -2.0), quat_from_euler(0.0, 0.0, 0.0)),
+    ]
+    for k in range(30 + len(special)):
         pos = (rng.uniform(-60, 60), rng.uniform(-40, 40), -rng.uniform(0.5, 15))
         q = quat_from_euler(rng.uniform(-0.4, 0.4), rng.uniform(-0.4, 0.4), rng.uniform(-3, 3))
+        if k >= 30:
+            pos, q = special[k - 30]
         drone = ((pos[0] + 4.0, pos[1], pos[2]), quat_from_euler(0, 0, 0.3))
         a = fast.render(world, pos, q, [drone])
         b = ref.render(world, pos, q, [drone])
