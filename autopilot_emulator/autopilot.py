@@ -53,6 +53,8 @@ class VehicleIO(Protocol):
     def read_position_velocity(self) -> tuple[float, float, float, float, float, float]: ...
     def set_motor_commands(self, u0: float, u1: float, u2: float, u3: float) -> None: ...
     def check_health(self) -> str | None: ...
+    def health_and_state(self) -> tuple[str | None, tuple[float, float, float, float, float,
+                                                          float], Vec3]: ...
 
 
 class Autopilot:
@@ -167,11 +169,9 @@ class Autopilot:
         """Position-rate step: health, commander, position/velocity control."""
         cmd = self.commander
         now = io.time_s
-        crash = io.check_health()
+        crash, (n, e, d, vn, ve, vd), (roll, pitch, yaw) = io.health_and_state()
         if crash is not None:
             cmd.on_crash(crash, now)
-        n, e, d, vn, ve, vd = io.read_position_velocity()
-        roll, pitch, yaw = io.read_euler()
         yaw = wrap_pi(yaw)
         est = VehicleEstimate((n, e, d), (vn, ve, vd), roll, pitch, yaw)
         self.setpoint = sp = cmd.update(now, self.position_dt, est)

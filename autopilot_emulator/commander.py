@@ -47,6 +47,8 @@ from sim_bridge.frames import GeoOrigin, heading_to_ned, wrap_pi
 
 NAN = float("nan")
 _isnan = math.isnan
+_MANUAL_STATES = (NavState.MANUAL, NavState.STABILIZED, NavState.ALTCTL, NavState.POSCTL)
+"""NavState.is_manual's states, for a test by identity in the periodic update."""
 MAX_POSITION_M = 10_000.0
 """Offboard positions beyond this distance from the origin are refused as nonsense."""
 MAX_ACCEL_M_S2 = 20.0
@@ -124,6 +126,7 @@ class Commander:
 
     def __init__(self, params: Parameters, origin: GeoOrigin | None = None) -> None:
         self.params = params
+        self._pv = params.values  # live view: the periodic update reads it without a call
         self.origin = origin or GeoOrigin()
         self.armed = False
         self.nav_state = NavState.AUTO_LOITER  # PX4 without RC boots into Hold
@@ -178,7 +181,7 @@ class Commander:
 
     def offboard_stream_ok(self, now: float) -> bool:
         """A setpoint stream is present: the last setpoint is younger than COM_OF_LOSS_T."""
-        return now - self._offboard_time <= self.params["COM_OF_LOSS_T"]
+        return now - self._offboard_time <= self._pv["COM_OF_LOSS_T"]
 
     def manual_ok(self, now: float) -> bool:
         return self._manual is not None and now - self._manual_time <= self.params["COM_RC_LOSS_T"]
@@ -430,9 +433,10 @@ class Commander:
 
     def _failsafes(self, now: float) -> None:
         state = self.nav_state
-        if state is NavState.OFFBOARD and not self.offboard_stream_ok(now):
-            self._fallback(self.params["COM_OBL_RC_ACT"], "offboard setpoints lost", now)
-        elif state.is_manual and not self.manual_ok(now):
+        if state is NavState.OFFBOARD:
+            if now - self._offboard_time > self._pv["COM_OF_LOSS_T"]:
+                self._fallback(self.params["COM_OBL_RC_ACT"], "offboard setpoints lost", now)
+        elif state in _MANUAL_STATES and not self.manual_ok(now):
             action = {1: 5, 2: 3, 3: 4, 5: 6, 6: 7}.get(int(self.params["NAV_RCL_ACT"]), 5)
             self._fallback(action, "manual control lost", now)
 
@@ -534,7 +538,7 @@ class Commander:
     def _offboard_setpoint(self, dt: float) -> ControlSetpoint:
         sp = self._offboard_sp
         assert sp is not None
-        prm = self.params
+        prm = self._pv
         m = sp.type_mask
         est = self.est
         pos = (NAN if m & IGNORE_PX else sp.x, NAN if m & IGNORE_PY else sp.y,
@@ -557,8 +561,10 @@ class Commander:
         if not _isnan(vel[2]):
             vel = (vel[0], vel[1], min(max(vel[2], -prm["MPC_Z_VEL_MAX_UP"]),
                                        prm["MPC_Z_VEL_MAX_DN"]))
-        acc = tuple(a if _isnan(a) else min(max(a, -MAX_ACCEL_M_S2), MAX_ACCEL_M_S2)
-                    for a in acc)  # type: ignore[assignment]
+        a0, a1, a2 = acc
+        acc = (a0 if a0 != a0 else min(max(a0, -MAX_ACCEL_M_S2), MAX_ACCEL_M_S2),
+               a1 if a1 != a1 else min(max(a1, -MAX_ACCEL_M_S2), MAX_ACCEL_M_S2),
+               a2 if a2 != a2 else min(max(a2, -MAX_ACCEL_M_S2), MAX_ACCEL_M_S2))
         yawspeed = 0.0
         if not m & IGNORE_YAW:
             self._yaw_sp = wrap_pi(sp.yaw)
@@ -643,7 +649,7 @@ class Commander:
 
     # -- land detector ----------------------------------------------------------------------
     def _land_detector(self, now: float, dt: float, sp: ControlSetpoint) -> None:
-        prm = self.params
+        prm = self._pv
         est = self.est
         vz = est.vel[2]
         if self.landed:

@@ -15,8 +15,9 @@ INT32 values travel bytewise in the float field.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
+from types import MappingProxyType
 
 FLOAT = "FLOAT"
 INT32 = "INT32"
@@ -155,6 +156,7 @@ class Parameters:
 
     def __init__(self, overrides: dict[str, float] | None = None) -> None:
         self._values: dict[str, float] = {s.name: s.default for s in PARAM_SPECS}
+        self._view = MappingProxyType(self._values)
         self._listeners: list[Callable[[str, float], None]] = []
         for name, value in (overrides or {}).items():
             self.set(name, value)
@@ -164,6 +166,12 @@ class Parameters:
             return self._values[name]
         except KeyError:
             raise ParameterError(f"unknown parameter {name!r}") from None
+
+    @property
+    def values(self) -> Mapping[str, float]:
+        """The live values by name, read-only (a view: later sets show through); for loops
+        that read parameters at every tick without a method call per lookup."""
+        return self._view
 
     def __contains__(self, name: object) -> bool:
         return name in self._values

@@ -369,14 +369,35 @@ class F450Airframe:
         """
         if self.crashed is not None:
             return self.crashed
+        return self._health(self._get_phi(), self._get_theta(), self._get_psi(),
+                            self._get_lat(), self._get_lon(), self._get_hagl(),
+                            self._get_vn(), self._get_ve(), self._get_vd())
+
+    def health_and_state(self) -> tuple[str | None, tuple[float, float, float, float, float,
+                                                          float], Vec3]:
+        """``check_health()``, ``read_position_velocity()`` and ``read_euler()`` at once, each
+        FDM property read once (the autopilot's position-loop tick)."""
         phi = self._get_phi()
         theta = self._get_theta()
+        psi = self._get_psi()
+        lat = self._get_lat()
+        lon = self._get_lon()
+        hagl = self._get_hagl()
         vn = self._get_vn()
         ve = self._get_ve()
         vd = self._get_vd()
+        crash = self.crashed
+        if crash is None:
+            crash = self._health(phi, theta, psi, lat, lon, hagl, vn, ve, vd)
+        return crash, ((lat - self._lat0) * self._k_north, (lon - self._lon0) * self._k_east,
+                       -hagl * FT_TO_M, vn * FT_TO_M, ve * FT_TO_M, vd * FT_TO_M), (phi, theta,
+                                                                                   psi)
+
+    def _health(self, phi: float, theta: float, psi: float, lat: float, lon: float,
+                hagl: float, vn: float, ve: float, vd: float) -> str | None:
         # One NaN or inf anywhere in the state reaches these within a step; a sum tests all.
-        total = (phi + theta + self._get_psi() + self._get_p() + self._get_q() + self._get_r()
-                 + self._get_lat() + self._get_lon() + self._get_hagl() + vn + ve + vd)
+        total = (phi + theta + psi + self._get_p() + self._get_q() + self._get_r()
+                 + lat + lon + hagl + vn + ve + vd)
         if not math.isfinite(total):
             self.crashed = "nonfinite_state"
             return self.crashed
