@@ -92,6 +92,10 @@ static PyObject *rasterize(PyObject *module, PyObject *args) {
         depth[i] = INFINITY;
         hit[i] = -1;
     }
+    int finite = isfinite(fx) && isfinite(fy) && isfinite(cx) && isfinite(cy);
+    for (int i = 0; i < 9; i++) finite = finite && isfinite(r[i]);
+    for (int i = 0; i < 3; i++) finite = finite && isfinite(t[i]);
+    if (!finite) nt = 0; /* a non-finite pose sees nothing */
     /* The view frustum of the window: x / z within [x0, x1], y / z within [y0, y1]. */
     double x0 = (left - cx) / fx, x1 = (left + w - cx) / fx;
     double y0 = (top - cy) / fy, y1 = (top + h - cy) / fy;
@@ -119,12 +123,16 @@ static PyObject *rasterize(PyObject *module, PyObject *args) {
             vmin = v < vmin ? v : vmin;
             vmax = v > vmax ? v : vmax;
         }
-        /* Pixel centres col + 0.5 within [umin, umax], inside the window. */
-        double cl = ceil(umin - 0.5), ch = floor(umax - 0.5);
-        double rl = ceil(vmin - 0.5), rh = floor(vmax - 0.5);
-        int c0 = cl < left ? left : (int)cl, c1 = ch > left + w - 1 ? left + w - 1 : (int)ch;
-        int r0 = rl < top ? top : (int)rl, r1 = rh > top + h - 1 ? top + h - 1 : (int)rh;
-        if (c0 > c1 || r0 > r1) continue;
+        if (!(umin <= umax) || !(vmin <= vmax)) continue; /* NaN: nothing to draw */
+        /* Pixel centres col + 0.5 within [umin, umax], inside the window: clamped in double
+         * (the projection of a vertex just in front of the camera can be huge) before the
+         * casts to int. */
+        double cl = fmax(ceil(umin - 0.5), (double)left);
+        double ch = fmin(floor(umax - 0.5), (double)(left + w - 1));
+        double rl = fmax(ceil(vmin - 0.5), (double)top);
+        double rh = fmin(floor(vmax - 0.5), (double)(top + h - 1));
+        if (!(cl <= ch) || !(rl <= rh)) continue;
+        int c0 = (int)cl, c1 = (int)ch, r0 = (int)rl, r1 = (int)rh;
         /* Edge planes through the camera and the triangle's plane. */
         V3 eab = cross(a, b), ebc = cross(b, c), eca = cross(c, a);
         V3 n = cross(sub(b, a), sub(c, a));

@@ -515,3 +515,20 @@ def test_renderer_choice_and_fallback(monkeypatch):
     assert len([w for w in caught if "no C compiler" in str(w.message)]) == 1
     with pytest.raises(RuntimeError, match="no C compiler"):
         PinholeCamera(renderer="raster")
+
+
+def test_compiled_renderer_survives_degenerate_input():
+    """A triangle whose clipped corner projects beyond any int (a vertex 0.1 mm in front of
+    the camera, 2 km aside) draws what a ray caster sees (here nothing) instead of indexing
+    outside the image; a non-finite pose sees nothing."""
+    from sim_bridge.raster import RasterScene
+
+    scene = RasterScene([(np.array([(-101.0, 0.0, -100.0), (2000.0, -5.0, 1e-4),
+                                    (2000.0, 5.0, 1e-4)]), np.array([[0, 1, 2]]))])
+    eye = np.eye(3)
+    depth, hit = scene.render(eye, np.zeros(3), 128.0, 128.0, 128.0, 72.0, (0, 0, 144, 256))
+    assert (hit < 0).all() and np.isinf(depth).all()
+    world = build_world(Geofence(), None, 0)
+    for bad in ((math.inf, 0.0, -5.0), (math.nan, 0.0, -5.0)):
+        frame = PinholeCamera(renderer="raster").render(world, bad, quat_from_euler(0, 0, 3.1))
+        assert (frame.category == -1).all()
