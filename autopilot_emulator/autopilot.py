@@ -21,7 +21,7 @@ from __future__ import annotations
 import math
 import os
 import warnings
-from typing import Protocol
+from typing import Any, Protocol
 
 from autopilot_emulator import compiled
 from autopilot_emulator.commander import Commander, ControlSetpoint, VehicleEstimate
@@ -31,9 +31,10 @@ from autopilot_emulator.control import (
     RateController,
     thrust_to_attitude,
 )
+from autopilot_emulator.messages import FRAME_BODY_NED, NavState, PositionTarget
 from autopilot_emulator.mixer import QuadXMixer
 from autopilot_emulator.params import Parameters
-from sim_bridge.frames import GeoOrigin, Quat, Vec3, quat_from_euler, wrap_pi
+from sim_bridge.frames import FT_TO_M, GeoOrigin, Quat, Vec3, quat_from_euler, wrap_pi
 
 INNER_LOOPS = ("auto", "compiled", "python")
 _warned_fallback = False
@@ -104,6 +105,9 @@ class Autopilot:
                                      compiled.position_gains(self.pos_ctrl))
                    if self.inner_loop == "compiled" else None)
         """The compiled loop (``_inner_loop.Loop``), None on the Python backend."""
+        self._fast_io: Any = None
+        """The airframe whose OFFBOARD ticks the compiled loop runs (``enable_fast_tick``)."""
+        self._fast_sp: PositionTarget | None = None
 
     def _on_param(self, name: str, value: float) -> None:
         self.pos_ctrl.configure(self.params)
@@ -113,6 +117,36 @@ class Autopilot:
         if self._c is not None:
             self._c.configure(self._gains())
             self._c.configure_position(compiled.position_gains(self.pos_ctrl))
+            if self._fast_io is not None:
+                self._configure_offboard()
+
+    def enable_fast_tick(self, airframe: Any) -> None:
+        """Let the compiled loop run the OFFBOARD position-loop ticks of ``airframe`` (an
+        ``F450Airframe`` whose FDM getters the loop is bound to): health check, estimate,
+        the commander's OFFBOARD update and the position loop in one C call, the same
+        arithmetic as the Python path (``tests/test_inner_loop.py``). Any tick that would do
+        more (a crash, a lost stream, landing) runs in Python."""
+        if self._c is None:
+            raise RuntimeError("the fast tick needs the compiled inner loop")
+        self._fast_io = airframe
+        self._fast_sp = None
+        self._configure_offboard()
+
+    def disable_fast_tick(self) -> None:
+        """Every position-loop tick in Python again."""
+        self._fast_io = None
+        self._fast_sp = None
+
+    def _configure_offboard(self) -> None:
+        af, p = self._fast_io, self.params
+        assert self._c is not None
+        self._c.configure_offboard(
+            (FT_TO_M, af._lat0, af._lon0, af._k_north, af._k_east, af._crash_speed,
+             af._flip_cos),
+            (p["COM_OF_LOSS_T"], p["MPC_XY_VEL_MAX"], p["MPC_Z_VEL_MAX_UP"],
+             p["MPC_Z_VEL_MAX_DN"], math.radians(p["MC_YAWRATE_MAX"]), math.radians(30.0),
+             p["LNDMC_Z_VEL_MAX"], p["LNDMC_XY_VEL_MAX"], p["MPC_THR_HOVER"], p["MPC_THR_MIN"],
+             self.position_dt))
 
     def _gains(self) -> tuple[float, ...]:
         return compiled.gains(self.rate_ctrl, self.att_ctrl, self.mixer)
@@ -169,6 +203,10 @@ class Autopilot:
         """Position-rate step: health, commander, position/velocity control."""
         cmd = self.commander
         now = io.time_s
+        if (io is self._fast_io and cmd.nav_state is NavState.OFFBOARD and cmd.armed
+                and not cmd.landed and cmd.crashed is None and io.crashed is None  # type: ignore[attr-defined]
+                and self._fast_tick(io, cmd, now)):
+            return
         crash, (n, e, d, vn, ve, vd), (roll, pitch, yaw) = io.health_and_state()
         if crash is not None:
             cmd.on_crash(crash, now)
@@ -208,6 +246,33 @@ class Autopilot:
                                        sp.tilt_max)
             self.q_sp, self.thrust = thrust_to_attitude(thr, yaw_sp)
         cmd.thrust_sp = self.thrust
+
+    def _fast_tick(self, af: Any, cmd: Commander, now: float) -> bool:
+        """The compiled OFFBOARD tick; False where it leaves the tick to Python."""
+        c = self._c
+        assert c is not None
+        sp = cmd._offboard_sp
+        if sp is None:
+            return False
+        if sp is not self._fast_sp:
+            c.set_offboard(sp.type_mask, sp.frame == FRAME_BODY_NED,
+                           (sp.x, sp.y, sp.z, sp.vx, sp.vy, sp.vz, sp.afx, sp.afy, sp.afz,
+                            sp.yaw, sp.yaw_rate))
+            self._fast_sp = sp
+        r = c.offboard_tick(now, cmd._offboard_time, cmd._yaw_sp, af._was_on_ground,
+                            af._air_speed, cmd.thrust_sp)
+        if r is None:
+            return False
+        (cmd._yaw_sp, self.yawspeed, af._was_on_ground, af._air_speed, thrust, q0, q1, q2, q3,
+         n, e, d, vn, ve, vd, roll, pitch, yaw) = r
+        cmd._now = now
+        cmd.est = VehicleEstimate((n, e, d), (vn, ve, vd), roll, pitch, yaw)
+        cmd._climb_intent = True
+        cmd._landed_timer = 0.0
+        self.thrust = cmd.thrust_sp = thrust
+        self.q_sp = (q0, q1, q2, q3)
+        self._fixed_esc = None
+        return True
 
     @property
     def fixed_esc(self) -> float | None:

@@ -555,7 +555,7 @@ class Commander:
             acc = (an, ae, acc[2])
         # Clamp to the PX4 limits (the controller would limit them anyway).
         vmax = prm["MPC_XY_VEL_MAX"]
-        vh = math.hypot(vel[0], vel[1])
+        vh = math.sqrt(vel[0] * vel[0] + vel[1] * vel[1])  # as the compiled tick computes it
         if vh > vmax:
             vel = (vel[0] / vh * vmax, vel[1] / vh * vmax, vel[2])
         if not _isnan(vel[2]):
@@ -675,7 +675,8 @@ class Commander:
             descend = (not _isnan(sp.vel[2]) and sp.vel[2] > 0.1) or (
                 not _isnan(sp.pos[2]) and sp.pos[2] > est.pos[2] + 0.3)
         ground_contact = (abs(vz) < prm["LNDMC_Z_VEL_MAX"]
-                          and math.hypot(est.vel[0], est.vel[1]) < prm["LNDMC_XY_VEL_MAX"]
+                          and math.sqrt(est.vel[0] * est.vel[0] + est.vel[1] * est.vel[1])
+                          < prm["LNDMC_XY_VEL_MAX"]
                           and descend)
         if ground_contact and self.thrust_sp <= low_thrust:
             self._landed_timer += dt

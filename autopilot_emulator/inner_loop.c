@@ -15,6 +15,12 @@
  * frame, so LockstepSim hands such stretches to ``advance`` and saves the Python interpreter's
  * work per frame.
  *
+ * ``offboard_tick`` runs a whole position-loop tick of a vehicle flying OFFBOARD (the
+ * airframe's health check, the estimate, Commander.update's OFFBOARD path and the position
+ * loop, ported from airframe.py, commander.py and autopilot.py the same way) and declines,
+ * changing nothing, wherever the Python tick would do anything else (a crash, a lost stream,
+ * the land detector counting): the Python tick then runs.
+ *
  * Build flags keep the arithmetic IEEE: no -ffast-math, no contraction into FMA.
  */
 
@@ -445,13 +451,29 @@ static double thrust_to_attitude(const double *thr, double yaw, double *q) {
 
 /* -- the Python type ------------------------------------------------------------------- */
 
-#define N_GET 6 /* p, q, r, phi, theta, psi */
+#define N_GET 13 /* p, q, r, phi, theta, psi, lat, lon, hagl, vn, ve, vd, wow */
 #define N_SET 4
+
+/* The commander's OFFBOARD tick (Commander.update in OFFBOARD, armed and airborne, with the
+ * airframe's health check and the estimate before it), for Loop.offboard_tick. */
+typedef struct {
+    /* FDM units and the airframe's constants (F450Airframe). */
+    double ft_to_m, lat0, lon0, k_north, k_east, crash_speed, flip_cos;
+    /* Parameters. */
+    double of_loss_t, xy_vel_max, z_vel_max_up, z_vel_max_dn, yawrate_max, yaw_lim;
+    double lnd_z_vel_max, lnd_xy_vel_max, thr_hover, thr_min, dt;
+    int configured;
+    /* The OFFBOARD setpoint (PositionTarget). */
+    int has_sp, frame_body;
+    long mask;
+    double sp[11]; /* x y z vx vy vz afx afy afz yaw yaw_rate */
+} Offboard;
 
 typedef struct {
     PyObject_HEAD
     InnerLoop s;
     PositionLoop pc;
+    Offboard ob;
     int att_div;
     double fixed; /* ESC command of every motor while >= 0 (off / idle); < 0: controlled */
     int frozen;   /* a crashed FDM: no run */
@@ -491,6 +513,7 @@ static int loop_init(LoopObject *self, PyObject *args, PyObject *kwds) {
     }
     memset(&self->s, 0, sizeof(InnerLoop));
     memset(&self->pc, 0, sizeof(PositionLoop));
+    memset(&self->ob, 0, sizeof(Offboard));
     self->s.rate_dt = dt;
     self->s.q_sp[0] = 1.0;
     self->att_div = att_div;
@@ -595,6 +618,7 @@ static PyObject *loop_reset_position(LoopObject *self, PyObject *unused) {
 }
 
 static int doubles(PyObject *const *args, Py_ssize_t n, Py_ssize_t want, double *out);
+static int read_double(PyObject *getter, double *out);
 
 /* position(n, e, d, vn, ve, vd, pos_sp x3, vel_sp x3, acc_sp x3, tilt_max, yaw, yawspeed,
  * landed) -> (qw, qx, qy, qz, thrust): the position step, its attitude setpoint taken as the
@@ -619,6 +643,145 @@ static PyObject *loop_position(LoopObject *self, PyObject *const *args, Py_ssize
     s->yawspeed = v[17];
     s->landed = landed;
     return Py_BuildValue("(ddddd)", s->q_sp[0], s->q_sp[1], s->q_sp[2], s->q_sp[3], s->thrust);
+}
+
+/* Python's float a % b. */
+static double py_mod(double a, double b) {
+    double m = fmod(a, b);
+    if (m != 0.0) {
+        if ((b < 0.0) != (m < 0.0)) m += b;
+    } else {
+        m = copysign(0.0, b);
+    }
+    return m;
+}
+
+/* frames.wrap_pi. */
+static double wrap_pi(double a) { return py_mod(a + M_PI, 2.0 * M_PI) - M_PI; }
+
+static PyObject *loop_configure_offboard(LoopObject *self, PyObject *args) {
+    Offboard *o = &self->ob;
+    if (!PyArg_ParseTuple(args, "(ddddddd)(ddddddddddd)", &o->ft_to_m, &o->lat0, &o->lon0,
+                          &o->k_north, &o->k_east, &o->crash_speed, &o->flip_cos, &o->of_loss_t,
+                          &o->xy_vel_max, &o->z_vel_max_up, &o->z_vel_max_dn, &o->yawrate_max,
+                          &o->yaw_lim, &o->lnd_z_vel_max, &o->lnd_xy_vel_max, &o->thr_hover,
+                          &o->thr_min, &o->dt))
+        return NULL;
+    o->configured = 1;
+    Py_RETURN_NONE;
+}
+
+static PyObject *loop_set_offboard(LoopObject *self, PyObject *args) {
+    Offboard *o = &self->ob;
+    int body;
+    if (!PyArg_ParseTuple(args, "lp(ddddddddddd)", &o->mask, &body, &o->sp[0], &o->sp[1],
+                          &o->sp[2], &o->sp[3], &o->sp[4], &o->sp[5], &o->sp[6], &o->sp[7],
+                          &o->sp[8], &o->sp[9], &o->sp[10]))
+        return NULL;
+    o->frame_body = body;
+    o->has_sp = 1;
+    Py_RETURN_NONE;
+}
+
+/* offboard_tick(now, offboard_time, yaw_sp, was_on_ground, air_speed, thrust_sp): one
+ * position-loop tick of an armed, airborne vehicle in OFFBOARD: the airframe's health check,
+ * the estimate, Commander.update (failsafe check, _offboard_setpoint, the land detector) and
+ * the position loop, exactly as the Python path computes them. Returns None, changing
+ * nothing, where that path would do anything else (a crash, a lost setpoint stream, the land
+ * detector starting to count): the caller then runs the Python tick. Otherwise the inner
+ * setpoint is set and it returns (yaw_sp, yawspeed, was_on_ground, air_speed, thrust,
+ * qw, qx, qy, qz, n, e, d, vn, ve, vd, roll, pitch, yaw). */
+static PyObject *loop_offboard_tick(LoopObject *self, PyObject *const *args, Py_ssize_t n) {
+    double a[6];
+    if (doubles(args, n, 6, a) < 0) return NULL;
+    Offboard *o = &self->ob;
+    if (!o->configured || !o->has_sp || self->run == NULL) {
+        PyErr_SetString(PyExc_RuntimeError, "offboard_tick: loop not configured or bound");
+        return NULL;
+    }
+    double now = a[0], offboard_time = a[1], yaw_sp = a[2], air_speed = a[4], thrust_sp = a[5];
+    int was_on_ground = a[3] != 0.0;
+    double v[N_GET];
+    for (int i = 0; i < N_GET; i++)
+        if (read_double(self->get[i], &v[i]) < 0) return NULL;
+    double p = v[0], q = v[1], r = v[2], phi = v[3], theta = v[4], psi = v[5];
+    double lat = v[6], lon = v[7], hagl = v[8], fvn = v[9], fve = v[10], fvd = v[11];
+    /* F450Airframe._health */
+    double total = phi + theta + psi + p + q + r + lat + lon + hagl + fvn + fve + fvd;
+    if (!isfinite(total)) Py_RETURN_NONE;
+    int on_ground = v[12] > 0.5;
+    double speed = o->ft_to_m * sqrt(fvn * fvn + fve * fve + fvd * fvd);
+    if (on_ground && !was_on_ground) {
+        double impact = pmax(speed, air_speed);
+        if (impact > o->crash_speed) Py_RETURN_NONE;
+    }
+    if (cos(phi) * cos(theta) < o->flip_cos) Py_RETURN_NONE;
+    double new_air_speed = on_ground ? 0.0 : speed;
+    /* The estimate (read_position_velocity, wrap_pi of the heading). */
+    double pos[3] = {(lat - o->lat0) * o->k_north, (lon - o->lon0) * o->k_east,
+                     -hagl * o->ft_to_m};
+    double vel[3] = {fvn * o->ft_to_m, fve * o->ft_to_m, fvd * o->ft_to_m};
+    double yaw = wrap_pi(psi);
+    /* Commander._failsafes: the OFFBOARD stream. */
+    if (now - offboard_time > o->of_loss_t) Py_RETURN_NONE;
+    /* Commander._offboard_setpoint. */
+    long m = o->mask;
+    const double *sp = o->sp;
+    double nan = NAN;
+    double ps[3] = {m & 0x1 ? nan : sp[0], m & 0x2 ? nan : sp[1], m & 0x4 ? nan : sp[2]};
+    double vs[3] = {m & 0x8 ? nan : sp[3], m & 0x10 ? nan : sp[4], m & 0x20 ? nan : sp[5]};
+    double as[3] = {m & 0x40 ? nan : sp[6], m & 0x80 ? nan : sp[7], m & 0x100 ? nan : sp[8]};
+    if (o->frame_body) {
+        ps[0] = ps[1] = ps[2] = nan;
+        double c = cos(yaw), s = sin(yaw);
+        double vn = c * vs[0] - s * vs[1], ve = s * vs[0] + c * vs[1];
+        double an = c * as[0] - s * as[1], ae = s * as[0] + c * as[1];
+        vs[0] = vn; vs[1] = ve;
+        as[0] = an; as[1] = ae;
+    }
+    double vmax = o->xy_vel_max;
+    double vh = sqrt(vs[0] * vs[0] + vs[1] * vs[1]);
+    if (vh > vmax) {
+        vs[0] = vs[0] / vh * vmax;
+        vs[1] = vs[1] / vh * vmax;
+    }
+    if (vs[2] == vs[2]) vs[2] = pmin(pmax(vs[2], -o->z_vel_max_up), o->z_vel_max_dn);
+    for (int i = 0; i < 3; i++)
+        if (as[i] == as[i]) as[i] = pmin(pmax(as[i], -20.0), 20.0); /* MAX_ACCEL_M_S2 */
+    double yawspeed = 0.0;
+    if (!(m & 0x400)) yaw_sp = wrap_pi(sp[9]);
+    if (!(m & 0x800)) {
+        double ymax = o->yawrate_max;
+        yawspeed = pmin(pmax(sp[10], -ymax), ymax);
+        if (m & 0x400) { /* Commander._integrate_yaw */
+            double y = wrap_pi(yaw_sp + yawspeed * o->dt);
+            double err = wrap_pi(y - yaw);
+            if (fabs(err) > o->yaw_lim) y = wrap_pi(yaw + copysign(o->yaw_lim, err));
+            yaw_sp = y;
+        }
+    }
+    /* Commander._land_detector, airborne: still counting nothing. */
+    double low_thrust = o->thr_min + (o->thr_hover - o->thr_min) * 0.3;
+    int descend = (vs[2] == vs[2] && vs[2] > 0.1) || (ps[2] == ps[2] && ps[2] > pos[2] + 0.3);
+    int ground_contact = fabs(vel[2]) < o->lnd_z_vel_max &&
+                         sqrt(vel[0] * vel[0] + vel[1] * vel[1]) < o->lnd_xy_vel_max && descend;
+    if (ground_contact && thrust_sp <= low_thrust) Py_RETURN_NONE;
+    /* Autopilot._outer: the position loop and the inner setpoint. */
+    double ysp = yaw_sp != yaw_sp ? yaw : yaw_sp;
+    PositionLoop *c = &self->pc;
+    if (!(c->dt > 0.0)) {
+        PyErr_SetString(PyExc_RuntimeError, "position loop not configured");
+        return NULL;
+    }
+    position(c, pos, vel, ps, vs, as, nan);
+    InnerLoop *il = &self->s;
+    il->thrust = thrust_to_attitude(c->thr_sp, ysp, il->q_sp);
+    il->yawspeed = yawspeed;
+    il->landed = 0;
+    return Py_BuildValue("(ddOddddddddddddddd)", yaw_sp, yawspeed,
+                         on_ground ? Py_True : Py_False, new_air_speed, il->thrust, il->q_sp[0],
+                         il->q_sp[1], il->q_sp[2], il->q_sp[3], pos[0], pos[1], pos[2], vel[0],
+                         vel[1], vel[2], phi, theta, yaw);
 }
 
 static PyObject *loop_reset_rate(LoopObject *self, PyObject *unused) {
@@ -663,7 +826,8 @@ static PyObject *loop_bind(LoopObject *self, PyObject *args) {
         return NULL;
     if (PyTuple_GET_SIZE(getters) != N_GET || PyTuple_GET_SIZE(setters) != N_SET) {
         PyErr_SetString(PyExc_ValueError,
-                        "bind(getters: (p, q, r, phi, theta, psi), setters: 4 ESC, run)");
+                        "bind(getters: (p, q, r, phi, theta, psi, lat, lon, hagl, vn, ve, vd, "
+                        "wow), setters: 4 ESC, run)");
         return NULL;
     }
     loop_clear(self);
@@ -732,6 +896,16 @@ static PyMethodDef loop_methods[] = {
      "configure_position(gains): pos_p[3] vel_p[3] vel_i[3] vel_d[3] hover thr_min thr_max "
      "thr_xy_marg tilt_max cos_tilt_max vel_max_xy vel_max_up vel_max_dn veld_alpha dt "
      "(23 floats)"},
+    {"configure_offboard", (PyCFunction)loop_configure_offboard, METH_VARARGS,
+     "configure_offboard((ft_to_m, lat0, lon0, k_north, k_east, crash_speed, flip_cos), "
+     "(of_loss_t, xy_vel_max, z_vel_max_up, z_vel_max_dn, yawrate_max, yaw_lim, "
+     "lnd_z_vel_max, lnd_xy_vel_max, thr_hover, thr_min, dt))"},
+    {"set_offboard", (PyCFunction)loop_set_offboard, METH_VARARGS,
+     "set_offboard(type_mask, body_frame, (x, y, z, vx, vy, vz, afx, afy, afz, yaw, "
+     "yaw_rate)): the OFFBOARD setpoint offboard_tick flies"},
+    {"offboard_tick", (PyCFunction)(void (*)(void))loop_offboard_tick, METH_FASTCALL,
+     "offboard_tick(now, offboard_time, yaw_sp, was_on_ground, air_speed, thrust_sp) -> "
+     "None (run the Python tick) or the tick's results"},
     {"reset_position", (PyCFunction)loop_reset_position, METH_NOARGS,
      "the position loop's PositionController.reset"},
     {"position", (PyCFunction)(void (*)(void))loop_position, METH_FASTCALL,

@@ -51,6 +51,20 @@ class LockstepSim:
         self.steps = 0
         self._loops: tuple | None = None  # type: ignore[type-arg]
         self._fast: bool | None = None
+        self._fast_ticks = True
+
+    @property
+    def fast_ticks(self) -> bool:
+        """With the compiled loop, OFFBOARD position-loop ticks run in C too
+        (``Autopilot.enable_fast_tick``); False keeps them in Python (the reference)."""
+        return self._fast_ticks
+
+    @fast_ticks.setter
+    def fast_ticks(self, on: bool) -> None:
+        self._fast_ticks = bool(on)
+        for v in self.vehicles:
+            v.autopilot.disable_fast_tick()
+        self._fast = None  # advance() binds anew
 
     @property
     def time_s(self) -> float:
@@ -102,7 +116,10 @@ class LockstepSim:
                     af = v.airframe
                     v.autopilot._c.bind(  # type: ignore[union-attr]
                         (af._get_p, af._get_q, af._get_r, af._get_phi, af._get_theta,
-                         af._get_psi), tuple(af._esc), af._run)
+                         af._get_psi, af._get_lat, af._get_lon, af._get_hagl, af._get_vn,
+                         af._get_ve, af._get_vd, af._get_wow), tuple(af._esc), af._run)
+                    if self._fast_ticks:
+                        v.autopilot.enable_fast_tick(af)
                 self._loops = tuple(loops)
         return self._fast
 

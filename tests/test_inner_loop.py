@@ -209,3 +209,66 @@ def test_compiled_position_loop_matches_the_reference_on_hard_cases() -> None:
         assert st["vel_sp"] == ref.vel_sp or all(
             a == b or (a != a and b != b) for a, b in zip(st["vel_sp"], ref.vel_sp, strict=True))
         assert st["q_sp"] == q and st["thrust"] == thrust  # the inner loop's setpoint
+
+
+def _offboard_mission(fast: bool) -> tuple[list[tuple[float, ...]], dict[str, int], Flight]:
+    """Take-off, then OFFBOARD through every setpoint form (BODY_NED velocity with yaw rate,
+    LOCAL_NED velocity with yaw, position with velocity and acceleration feed-forward, a
+    saturating step), a lost setpoint stream (failsafe to hold), back to OFFBOARD and a
+    descent onto the ground (the land detector's count, landing, auto-disarm); traced after
+    every 0.1 s, with the number of ticks the compiled tick took and left to Python."""
+    f = Flight(inner_loop="compiled")
+    f.sim.fast_ticks = fast
+    ap = f.v.autopilot
+    counts = {"fast": 0, "python": 0}
+    original = ap._fast_tick
+
+    def counted(*args: object) -> bool:
+        done = original(*args)  # type: ignore[arg-type]
+        counts["fast" if done else "python"] += 1
+        return done
+
+    ap._fast_tick = counted  # type: ignore[method-assign]
+    af = f.v.airframe
+    trace: list[tuple[float, ...]] = []
+
+    def fly(sp: PositionTarget | None, seconds: float) -> None:
+        for _ in range(int(round(seconds * 10))):
+            if sp is not None:
+                f.setpoint(sp)
+            f.sim.run(0.1)
+            trace.append((*af.motor_commands, *af.read_rates(), *af.read_euler(),
+                          *af.read_position_velocity(), f.cmd._yaw_sp, f.cmd.thrust_sp))
+
+    f.takeoff(6.0)
+    fly(PositionTarget.velocity_ned(0.0, 0.0, 0.0), 0.3)
+    assert f.set_mode(NavState.OFFBOARD).accepted
+    fly(PositionTarget.velocity_body(4.0, 1.0, -0.5, yaw_rate=0.8), 3.0)
+    fly(PositionTarget.velocity_body(15.0, 0.0, 0.0, yaw_rate=-3.0), 2.0)  # saturating
+    fly(PositionTarget.velocity_ned(-3.0, 2.0, 0.5, yaw=2.5), 3.0)
+    fly(PositionTarget.position_ned(5.0, -4.0, -8.0, yaw=-2.9, velocity=(1.0, -1.0, 0.0),
+                                    accel=(0.5, 0.2, 0.0)), 4.0)
+    fly(None, 2.0)  # the stream stops: OFFBOARD loss failsafe
+    assert f.cmd.nav_state is not NavState.OFFBOARD
+    fly(PositionTarget.velocity_ned(0.0, 0.0, 0.0), 0.3)
+    assert f.set_mode(NavState.OFFBOARD).accepted
+    fly(PositionTarget.velocity_ned(0.0, 0.0, 1.5), 14.0)  # down onto the ground
+    assert f.cmd.landed
+    return trace, counts, f
+
+
+@needs_compiler
+def test_compiled_offboard_tick_flies_exactly_as_the_python_tick() -> None:
+    """The compiled OFFBOARD tick (health, estimate, commander, position loop in one call)
+    against the Python tick on the same compiled inner loop: every state, ESC command, yaw
+    setpoint and thrust identical to the bit through all setpoint forms, a failsafe and a
+    landing; most ticks compiled, the ones that change modes or count the land detector in
+    Python."""
+    ref, ref_counts, _ = _offboard_mission(fast=False)
+    got, counts, f = _offboard_mission(fast=True)
+    assert ref_counts == {"fast": 0, "python": 0}
+    assert len(got) == len(ref)
+    for i, (a, b) in enumerate(zip(got, ref, strict=True)):
+        assert a == b, f"trace differs at {i / 10:.1f} s"
+    assert counts["fast"] > 800 and counts["python"] > 0
+    assert f.cmd.landed
