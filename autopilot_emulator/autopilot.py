@@ -191,6 +191,10 @@ class Autopilot:
         if self._tick % self._div == 0:
             self._outer(io)
 
+    def begin_tick(self, io: VehicleIO) -> bool:
+        """The outer step now (a position-loop tick is due); True when it ran compiled."""
+        return self._outer(io)
+
     def end_frames(self, frames: int) -> None:
         self._tick += frames
 
@@ -199,14 +203,13 @@ class Autopilot:
         """Frames from now up to (not including) the next outer step after this one."""
         return self._div - self._tick % self._div
 
-    def _outer(self, io: VehicleIO) -> None:
-        """Position-rate step: health, commander, position/velocity control."""
+    def _outer(self, io: VehicleIO) -> bool:
+        """Position-rate step: health, commander, position/velocity control. True when the
+        compiled OFFBOARD tick ran it."""
         cmd = self.commander
         now = io.time_s
-        if (io is self._fast_io and cmd.nav_state is NavState.OFFBOARD and cmd.armed
-                and not cmd.landed and cmd.crashed is None and io.crashed is None  # type: ignore[attr-defined]
-                and self._fast_tick(io, cmd, now)):
-            return
+        if io is self._fast_io and self._fast_tick(now):
+            return True
         crash, (n, e, d, vn, ve, vd), (roll, pitch, yaw) = io.health_and_state()
         if crash is not None:
             cmd.on_crash(crash, now)
@@ -222,7 +225,7 @@ class Autopilot:
             if self._c is not None:
                 self._c.reset_rate()
                 self._c.reset_position()
-            return
+            return False
         self._fixed_esc = None
         yaw_sp = yaw if math.isnan(sp.yaw) else sp.yaw
         self.yawspeed = sp.yawspeed
@@ -246,25 +249,47 @@ class Autopilot:
                                        sp.tilt_max)
             self.q_sp, self.thrust = thrust_to_attitude(thr, yaw_sp)
         cmd.thrust_sp = self.thrust
+        return False
 
-    def _fast_tick(self, af: Any, cmd: Commander, now: float) -> bool:
-        """The compiled OFFBOARD tick; False where it leaves the tick to Python."""
-        c = self._c
-        assert c is not None
+    def fast_begin(self) -> bool:
+        """Ready the compiled loop to run this vehicle's OFFBOARD ticks (``advance_fast`` or
+        one ``offboard_tick``): True when the vehicle is in the state those ticks cover
+        (armed, airborne, OFFBOARD with a setpoint, nothing crashed), with its commander's
+        and airframe's tick state handed over; False: its ticks run in Python."""
+        af = self._fast_io
+        cmd = self.commander
+        if (af is None or cmd.nav_state is not NavState.OFFBOARD or not cmd.armed
+                or cmd.landed or cmd.crashed is not None or af.crashed is not None):
+            return False
         sp = cmd._offboard_sp
         if sp is None:
             return False
+        c = self._c
+        assert c is not None
         if sp is not self._fast_sp:
             c.set_offboard(sp.type_mask, sp.frame == FRAME_BODY_NED,
                            (sp.x, sp.y, sp.z, sp.vx, sp.vy, sp.vz, sp.afx, sp.afy, sp.afz,
                             sp.yaw, sp.yaw_rate))
             self._fast_sp = sp
-        r = c.offboard_tick(now, cmd._offboard_time, cmd._yaw_sp, af._was_on_ground,
-                            af._air_speed, cmd.thrust_sp)
-        if r is None:
-            return False
-        (cmd._yaw_sp, self.yawspeed, af._was_on_ground, af._air_speed, thrust, q0, q1, q2, q3,
-         n, e, d, vn, ve, vd, roll, pitch, yaw) = r
+        c.fast_begin(cmd._offboard_time, cmd._yaw_sp, af._was_on_ground, af._air_speed,
+                     cmd.thrust_sp)
+        return True
+
+    def fast_end(self) -> int:
+        """Take back the state of the compiled ticks run since ``fast_begin`` (the last one's
+        results, as the Python tick leaves them); returns how many ran."""
+        c = self._c
+        assert c is not None
+        (ticks, now, yaw_sp, yawspeed, on_ground, air_speed, thrust, q0, q1, q2, q3,
+         n, e, d, vn, ve, vd, roll, pitch, yaw) = c.fast_state()
+        if not ticks:
+            return 0
+        cmd = self.commander
+        af = self._fast_io
+        cmd._yaw_sp = yaw_sp
+        self.yawspeed = yawspeed
+        af._was_on_ground = on_ground
+        af._air_speed = air_speed
         cmd._now = now
         cmd.est = VehicleEstimate((n, e, d), (vn, ve, vd), roll, pitch, yaw)
         cmd._climb_intent = True
@@ -272,6 +297,16 @@ class Autopilot:
         self.thrust = cmd.thrust_sp = thrust
         self.q_sp = (q0, q1, q2, q3)
         self._fixed_esc = None
+        return int(ticks)
+
+    def _fast_tick(self, now: float) -> bool:
+        """This tick compiled; False where it is left to Python."""
+        if not self.fast_begin():
+            return False
+        assert self._c is not None
+        if not self._c.offboard_tick(now):
+            return False
+        self.fast_end()
         return True
 
     @property

@@ -467,6 +467,12 @@ typedef struct {
     int has_sp, frame_body;
     long mask;
     double sp[11]; /* x y z vx vy vz afx afy afz yaw yaw_rate */
+    /* Tick state (fast_begin) and the last compiled tick's results (fast_state). */
+    double offboard_time, yaw_sp, yawspeed, air_speed, thrust_sp;
+    int was_on_ground;
+    double est[9]; /* n e d vn ve vd roll pitch yaw */
+    double last_now;
+    long ticks;
 } Offboard;
 
 typedef struct {
@@ -683,54 +689,58 @@ static PyObject *loop_set_offboard(LoopObject *self, PyObject *args) {
     Py_RETURN_NONE;
 }
 
-/* offboard_tick(now, offboard_time, yaw_sp, was_on_ground, air_speed, thrust_sp): one
- * position-loop tick of an armed, airborne vehicle in OFFBOARD: the airframe's health check,
- * the estimate, Commander.update (failsafe check, _offboard_setpoint, the land detector) and
- * the position loop, exactly as the Python path computes them. Returns None, changing
- * nothing, where that path would do anything else (a crash, a lost setpoint stream, the land
- * detector starting to count): the caller then runs the Python tick. Otherwise the inner
- * setpoint is set and it returns (yaw_sp, yawspeed, was_on_ground, air_speed, thrust,
- * qw, qx, qy, qz, n, e, d, vn, ve, vd, roll, pitch, yaw). */
-static PyObject *loop_offboard_tick(LoopObject *self, PyObject *const *args, Py_ssize_t n) {
-    double a[6];
-    if (doubles(args, n, 6, a) < 0) return NULL;
+/* A prepared OFFBOARD tick: everything up to the position loop, nothing changed yet. */
+typedef struct {
+    double pos[3], vel[3], ps[3], vs[3], as[3];
+    double yaw_sp, yawspeed, ysp, new_air_speed, phi, theta, yaw;
+    int on_ground;
+} Prepared;
+
+/* The airframe's health check, the estimate and Commander.update's OFFBOARD path, from the
+ * FDM state now and the tick state in o: 1 with the tick in pre, 0 where the Python tick must
+ * run (a crash, a lost stream, the land detector counting), -1 on a Python error. */
+static int fast_prepare(LoopObject *self, double now, Prepared *pre) {
     Offboard *o = &self->ob;
-    if (!o->configured || !o->has_sp || self->run == NULL) {
-        PyErr_SetString(PyExc_RuntimeError, "offboard_tick: loop not configured or bound");
-        return NULL;
-    }
-    double now = a[0], offboard_time = a[1], yaw_sp = a[2], air_speed = a[4], thrust_sp = a[5];
-    int was_on_ground = a[3] != 0.0;
     double v[N_GET];
     for (int i = 0; i < N_GET; i++)
-        if (read_double(self->get[i], &v[i]) < 0) return NULL;
+        if (read_double(self->get[i], &v[i]) < 0) return -1;
     double p = v[0], q = v[1], r = v[2], phi = v[3], theta = v[4], psi = v[5];
     double lat = v[6], lon = v[7], hagl = v[8], fvn = v[9], fve = v[10], fvd = v[11];
     /* F450Airframe._health */
     double total = phi + theta + psi + p + q + r + lat + lon + hagl + fvn + fve + fvd;
-    if (!isfinite(total)) Py_RETURN_NONE;
+    if (!isfinite(total)) return 0;
     int on_ground = v[12] > 0.5;
     double speed = o->ft_to_m * sqrt(fvn * fvn + fve * fve + fvd * fvd);
-    if (on_ground && !was_on_ground) {
-        double impact = pmax(speed, air_speed);
-        if (impact > o->crash_speed) Py_RETURN_NONE;
+    if (on_ground && !o->was_on_ground) {
+        double impact = pmax(speed, o->air_speed);
+        if (impact > o->crash_speed) return 0;
     }
-    if (cos(phi) * cos(theta) < o->flip_cos) Py_RETURN_NONE;
-    double new_air_speed = on_ground ? 0.0 : speed;
+    if (cos(phi) * cos(theta) < o->flip_cos) return 0;
+    pre->on_ground = on_ground;
+    pre->new_air_speed = on_ground ? 0.0 : speed;
     /* The estimate (read_position_velocity, wrap_pi of the heading). */
-    double pos[3] = {(lat - o->lat0) * o->k_north, (lon - o->lon0) * o->k_east,
-                     -hagl * o->ft_to_m};
-    double vel[3] = {fvn * o->ft_to_m, fve * o->ft_to_m, fvd * o->ft_to_m};
+    double *pos = pre->pos, *vel = pre->vel;
+    pos[0] = (lat - o->lat0) * o->k_north;
+    pos[1] = (lon - o->lon0) * o->k_east;
+    pos[2] = -hagl * o->ft_to_m;
+    vel[0] = fvn * o->ft_to_m;
+    vel[1] = fve * o->ft_to_m;
+    vel[2] = fvd * o->ft_to_m;
     double yaw = wrap_pi(psi);
+    pre->phi = phi;
+    pre->theta = theta;
+    pre->yaw = yaw;
     /* Commander._failsafes: the OFFBOARD stream. */
-    if (now - offboard_time > o->of_loss_t) Py_RETURN_NONE;
+    if (now - o->offboard_time > o->of_loss_t) return 0;
     /* Commander._offboard_setpoint. */
     long m = o->mask;
     const double *sp = o->sp;
     double nan = NAN;
-    double ps[3] = {m & 0x1 ? nan : sp[0], m & 0x2 ? nan : sp[1], m & 0x4 ? nan : sp[2]};
-    double vs[3] = {m & 0x8 ? nan : sp[3], m & 0x10 ? nan : sp[4], m & 0x20 ? nan : sp[5]};
-    double as[3] = {m & 0x40 ? nan : sp[6], m & 0x80 ? nan : sp[7], m & 0x100 ? nan : sp[8]};
+    double *ps = pre->ps, *vs = pre->vs, *as = pre->as;
+    ps[0] = m & 0x1 ? nan : sp[0]; ps[1] = m & 0x2 ? nan : sp[1]; ps[2] = m & 0x4 ? nan : sp[2];
+    vs[0] = m & 0x8 ? nan : sp[3]; vs[1] = m & 0x10 ? nan : sp[4]; vs[2] = m & 0x20 ? nan : sp[5];
+    as[0] = m & 0x40 ? nan : sp[6]; as[1] = m & 0x80 ? nan : sp[7];
+    as[2] = m & 0x100 ? nan : sp[8];
     if (o->frame_body) {
         ps[0] = ps[1] = ps[2] = nan;
         double c = cos(yaw), s = sin(yaw);
@@ -748,7 +758,7 @@ static PyObject *loop_offboard_tick(LoopObject *self, PyObject *const *args, Py_
     if (vs[2] == vs[2]) vs[2] = pmin(pmax(vs[2], -o->z_vel_max_up), o->z_vel_max_dn);
     for (int i = 0; i < 3; i++)
         if (as[i] == as[i]) as[i] = pmin(pmax(as[i], -20.0), 20.0); /* MAX_ACCEL_M_S2 */
-    double yawspeed = 0.0;
+    double yaw_sp = o->yaw_sp, yawspeed = 0.0;
     if (!(m & 0x400)) yaw_sp = wrap_pi(sp[9]);
     if (!(m & 0x800)) {
         double ymax = o->yawrate_max;
@@ -765,23 +775,87 @@ static PyObject *loop_offboard_tick(LoopObject *self, PyObject *const *args, Py_
     int descend = (vs[2] == vs[2] && vs[2] > 0.1) || (ps[2] == ps[2] && ps[2] > pos[2] + 0.3);
     int ground_contact = fabs(vel[2]) < o->lnd_z_vel_max &&
                          sqrt(vel[0] * vel[0] + vel[1] * vel[1]) < o->lnd_xy_vel_max && descend;
-    if (ground_contact && thrust_sp <= low_thrust) Py_RETURN_NONE;
-    /* Autopilot._outer: the position loop and the inner setpoint. */
-    double ysp = yaw_sp != yaw_sp ? yaw : yaw_sp;
+    if (ground_contact && o->thrust_sp <= low_thrust) return 0;
+    pre->yaw_sp = yaw_sp;
+    pre->yawspeed = yawspeed;
+    pre->ysp = yaw_sp != yaw_sp ? yaw : yaw_sp; /* Autopilot._outer's yaw setpoint */
+    return 1;
+}
+
+/* The prepared tick's position loop and inner setpoint; the tick state moves on. */
+static void fast_commit(LoopObject *self, const Prepared *pre, double now) {
+    Offboard *o = &self->ob;
+    o->last_now = now;
     PositionLoop *c = &self->pc;
-    if (!(c->dt > 0.0)) {
-        PyErr_SetString(PyExc_RuntimeError, "position loop not configured");
-        return NULL;
-    }
-    position(c, pos, vel, ps, vs, as, nan);
+    position(c, pre->pos, pre->vel, pre->ps, pre->vs, pre->as, NAN);
     InnerLoop *il = &self->s;
-    il->thrust = thrust_to_attitude(c->thr_sp, ysp, il->q_sp);
-    il->yawspeed = yawspeed;
+    il->thrust = thrust_to_attitude(c->thr_sp, pre->ysp, il->q_sp);
+    il->yawspeed = pre->yawspeed;
     il->landed = 0;
-    return Py_BuildValue("(ddOddddddddddddddd)", yaw_sp, yawspeed,
-                         on_ground ? Py_True : Py_False, new_air_speed, il->thrust, il->q_sp[0],
-                         il->q_sp[1], il->q_sp[2], il->q_sp[3], pos[0], pos[1], pos[2], vel[0],
-                         vel[1], vel[2], phi, theta, yaw);
+    o->yaw_sp = pre->yaw_sp;
+    o->yawspeed = pre->yawspeed;
+    o->was_on_ground = pre->on_ground;
+    o->air_speed = pre->new_air_speed;
+    o->thrust_sp = il->thrust;
+    for (int i = 0; i < 3; i++) {
+        o->est[i] = pre->pos[i];
+        o->est[3 + i] = pre->vel[i];
+    }
+    o->est[6] = pre->phi;
+    o->est[7] = pre->theta;
+    o->est[8] = pre->yaw;
+    o->ticks += 1;
+}
+
+static int fast_ready(LoopObject *self) {
+    Offboard *o = &self->ob;
+    if (!o->configured || !o->has_sp || self->run == NULL || !(self->pc.dt > 0.0)) {
+        PyErr_SetString(PyExc_RuntimeError, "fast tick: loop not configured or bound");
+        return 0;
+    }
+    return 1;
+}
+
+/* fast_begin(offboard_time, yaw_sp, was_on_ground, air_speed, thrust_sp): the commander's
+ * and airframe's tick state, from Python, before compiled ticks. */
+static PyObject *loop_fast_begin(LoopObject *self, PyObject *const *args, Py_ssize_t n) {
+    double a[5];
+    if (doubles(args, n, 5, a) < 0) return NULL;
+    Offboard *o = &self->ob;
+    o->offboard_time = a[0];
+    o->yaw_sp = a[1];
+    o->was_on_ground = a[2] != 0.0;
+    o->air_speed = a[3];
+    o->thrust_sp = a[4];
+    o->ticks = 0;
+    Py_RETURN_NONE;
+}
+
+/* fast_state() -> (ticks, now, yaw_sp, yawspeed, was_on_ground, air_speed, thrust, qw, qx, qy,
+ * qz, n, e, d, vn, ve, vd, roll, pitch, yaw): compiled ticks since fast_begin and the last
+ * one's time and results, for Python to take back. */
+static PyObject *loop_fast_state(LoopObject *self, PyObject *unused) {
+    Offboard *o = &self->ob;
+    InnerLoop *il = &self->s;
+    const double *e = o->est;
+    return Py_BuildValue("(ldddOddddddddddddddd)", o->ticks, o->last_now, o->yaw_sp, o->yawspeed,
+                         o->was_on_ground ? Py_True : Py_False, o->air_speed, il->thrust,
+                         il->q_sp[0], il->q_sp[1], il->q_sp[2], il->q_sp[3], e[0], e[1], e[2],
+                         e[3], e[4], e[5], e[6], e[7], e[8]);
+}
+
+/* offboard_tick(now): one compiled tick after fast_begin; False (nothing changed) where the
+ * Python tick must run, else True with fast_state() holding the results. */
+static PyObject *loop_offboard_tick(LoopObject *self, PyObject *const *args, Py_ssize_t n) {
+    double now;
+    if (doubles(args, n, 1, &now) < 0) return NULL;
+    if (!fast_ready(self)) return NULL;
+    Prepared pre;
+    int ok = fast_prepare(self, now, &pre);
+    if (ok < 0) return NULL;
+    if (!ok) Py_RETURN_FALSE;
+    fast_commit(self, &pre, now);
+    Py_RETURN_TRUE;
 }
 
 static PyObject *loop_reset_rate(LoopObject *self, PyObject *unused) {
@@ -903,9 +977,13 @@ static PyMethodDef loop_methods[] = {
     {"set_offboard", (PyCFunction)loop_set_offboard, METH_VARARGS,
      "set_offboard(type_mask, body_frame, (x, y, z, vx, vy, vz, afx, afy, afz, yaw, "
      "yaw_rate)): the OFFBOARD setpoint offboard_tick flies"},
+    {"fast_begin", (PyCFunction)(void (*)(void))loop_fast_begin, METH_FASTCALL,
+     "fast_begin(offboard_time, yaw_sp, was_on_ground, air_speed, thrust_sp)"},
+    {"fast_state", (PyCFunction)loop_fast_state, METH_NOARGS,
+     "(ticks, now, yaw_sp, yawspeed, was_on_ground, air_speed, thrust, q[4], n, e, d, vn, ve, "
+     "vd, roll, pitch, yaw) of the compiled ticks since fast_begin"},
     {"offboard_tick", (PyCFunction)(void (*)(void))loop_offboard_tick, METH_FASTCALL,
-     "offboard_tick(now, offboard_time, yaw_sp, was_on_ground, air_speed, thrust_sp) -> "
-     "None (run the Python tick) or the tick's results"},
+     "offboard_tick(now) -> False (run the Python tick) or True (results in fast_state)"},
     {"reset_position", (PyCFunction)loop_reset_position, METH_NOARGS,
      "the position loop's PositionController.reset"},
     {"position", (PyCFunction)(void (*)(void))loop_position, METH_FASTCALL,
@@ -949,61 +1027,131 @@ static int read_double(PyObject *getter, double *out) {
     return (*out == -1.0 && PyErr_Occurred()) ? -1 : 0;
 }
 
-/* advance(loops, frames, tick0): ``frames`` frames of every vehicle, ticks tick0.. */
-static PyObject *advance(PyObject *module, PyObject *args) {
-    PyObject *loops;
-    long frames, tick0;
-    if (!PyArg_ParseTuple(args, "O!ll", &PyTuple_Type, &loops, &frames, &tick0)) return NULL;
+static int check_loops(PyObject *loops) {
     Py_ssize_t n = PyTuple_GET_SIZE(loops);
     for (Py_ssize_t k = 0; k < n; k++) {
         PyObject *o = PyTuple_GET_ITEM(loops, k);
         if (!PyObject_TypeCheck(o, &LoopType) || ((LoopObject *)o)->run == NULL) {
             PyErr_SetString(PyExc_TypeError, "advance() needs bound Loop objects");
-            return NULL;
+            return -1;
         }
     }
-    for (long f = 0; f < frames; f++) {
-        long tick = tick0 + f;
-        for (Py_ssize_t k = 0; k < n; k++) {
-            LoopObject *L = (LoopObject *)PyTuple_GET_ITEM(loops, k);
-            InnerLoop *s = &L->s;
-            double u[4];
-            if (L->fixed >= 0.0) {
-                for (int i = 0; i < 4; i++) u[i] = L->fixed;
-            } else {
-                double v[N_GET];
-                int att = tick % L->att_div == 0;
-                for (int i = 0; i < (att ? 6 : 3); i++)
-                    if (read_double(L->get[i], &v[i]) < 0) return NULL;
-                if (att) attitude(s, v[3], v[4], v[5]);
-                rate(s, v[0], v[1], v[2]);
-                mix(s);
-                for (int i = 0; i < 4; i++) u[i] = s->esc[i];
-            }
-            if (L->frozen) continue;
-            for (int i = 0; i < 4; i++) {
-                PyObject *x = PyFloat_FromDouble(u[i]);
-                if (x == NULL) return NULL;
-                PyObject *r = PyObject_CallOneArg(L->set[i], x);
-                Py_DECREF(x);
-                if (r == NULL) return NULL;
-                Py_DECREF(r);
-            }
+    return 0;
+}
+
+/* One frame of every loop at ``tick``: inner loops, ESC writes, then every FDM runs. */
+static int run_frame(PyObject *loops, long tick) {
+    Py_ssize_t n = PyTuple_GET_SIZE(loops);
+    for (Py_ssize_t k = 0; k < n; k++) {
+        LoopObject *L = (LoopObject *)PyTuple_GET_ITEM(loops, k);
+        InnerLoop *s = &L->s;
+        double u[4];
+        if (L->fixed >= 0.0) {
+            for (int i = 0; i < 4; i++) u[i] = L->fixed;
+        } else {
+            double v[6];
+            int att = tick % L->att_div == 0;
+            for (int i = 0; i < (att ? 6 : 3); i++)
+                if (read_double(L->get[i], &v[i]) < 0) return -1;
+            if (att) attitude(s, v[3], v[4], v[5]);
+            rate(s, v[0], v[1], v[2]);
+            mix(s);
+            for (int i = 0; i < 4; i++) u[i] = s->esc[i];
         }
-        for (Py_ssize_t k = 0; k < n; k++) {
-            LoopObject *L = (LoopObject *)PyTuple_GET_ITEM(loops, k);
-            if (L->frozen) continue;
-            PyObject *r = PyObject_CallNoArgs(L->run);
-            if (r == NULL) return NULL;
+        if (L->frozen) continue;
+        for (int i = 0; i < 4; i++) {
+            PyObject *x = PyFloat_FromDouble(u[i]);
+            if (x == NULL) return -1;
+            PyObject *r = PyObject_CallOneArg(L->set[i], x);
+            Py_DECREF(x);
+            if (r == NULL) return -1;
             Py_DECREF(r);
         }
     }
+    for (Py_ssize_t k = 0; k < n; k++) {
+        LoopObject *L = (LoopObject *)PyTuple_GET_ITEM(loops, k);
+        if (L->frozen) continue;
+        PyObject *r = PyObject_CallNoArgs(L->run);
+        if (r == NULL) return -1;
+        Py_DECREF(r);
+    }
+    return 0;
+}
+
+/* advance(loops, frames, tick0): ``frames`` frames of every vehicle, ticks tick0.. */
+static PyObject *advance(PyObject *module, PyObject *args) {
+    PyObject *loops;
+    long frames, tick0;
+    if (!PyArg_ParseTuple(args, "O!ll", &PyTuple_Type, &loops, &frames, &tick0)) return NULL;
+    if (check_loops(loops) < 0) return NULL;
+    for (long f = 0; f < frames; f++)
+        if (run_frame(loops, tick0 + f) < 0) return NULL;
     Py_RETURN_NONE;
+}
+
+/* advance_fast(loops, frames, tick0, steps0, dt, div) -> frames advanced: like advance, with
+ * every position-loop tick (tick % div == 0) of every loop run compiled (offboard_tick at
+ * time (steps0 + f) * dt); it stops before the first tick that any loop leaves to Python,
+ * having changed nothing of that tick. Every loop must be controlled (not fixed or frozen)
+ * and fast_begin'd. */
+static PyObject *advance_fast(PyObject *module, PyObject *args) {
+    PyObject *loops;
+    long frames, tick0, steps0, div;
+    double dt;
+    if (!PyArg_ParseTuple(args, "O!llldl", &PyTuple_Type, &loops, &frames, &tick0, &steps0,
+                          &dt, &div))
+        return NULL;
+    if (check_loops(loops) < 0) return NULL;
+    if (div < 1) {
+        PyErr_SetString(PyExc_ValueError, "advance_fast: div must be >= 1");
+        return NULL;
+    }
+    Py_ssize_t n = PyTuple_GET_SIZE(loops);
+    for (Py_ssize_t k = 0; k < n; k++) {
+        LoopObject *L = (LoopObject *)PyTuple_GET_ITEM(loops, k);
+        if (!fast_ready(L)) return NULL;
+        if (L->fixed >= 0.0 || L->frozen) {
+            PyErr_SetString(PyExc_ValueError, "advance_fast: a loop is not controlled");
+            return NULL;
+        }
+    }
+    Prepared stack_pre[8];
+    Prepared *pre = n <= 8 ? stack_pre : PyMem_Malloc(sizeof(Prepared) * (size_t)n);
+    if (pre == NULL) return PyErr_NoMemory();
+    long f = 0;
+    for (; f < frames; f++) {
+        long tick = tick0 + f;
+        if (tick % div == 0) {
+            double now = (double)(steps0 + f) * dt;
+            int all = 1;
+            for (Py_ssize_t k = 0; k < n && all; k++) {
+                int ok = fast_prepare((LoopObject *)PyTuple_GET_ITEM(loops, k), now, &pre[k]);
+                if (ok < 0) {
+                    f = -1;
+                    break;
+                }
+                all = ok;
+            }
+            if (f < 0 || !all) break;
+            for (Py_ssize_t k = 0; k < n; k++)
+                fast_commit((LoopObject *)PyTuple_GET_ITEM(loops, k), &pre[k], now);
+        }
+        if (run_frame(loops, tick) < 0) {
+            f = -1;
+            break;
+        }
+    }
+    if (pre != stack_pre) PyMem_Free(pre);
+    if (f < 0) return NULL;
+    return PyLong_FromLong(f);
 }
 
 static PyMethodDef module_methods[] = {
     {"advance", advance, METH_VARARGS,
      "advance(loops, frames, tick0): run whole frames of every bound loop and its FDM"},
+    {"advance_fast", advance_fast, METH_VARARGS,
+     "advance_fast(loops, frames, tick0, steps0, dt, div) -> frames: advance with the "
+     "position-loop ticks compiled, up to the first tick left to Python"},
     {NULL, NULL, 0, NULL},
 };
 

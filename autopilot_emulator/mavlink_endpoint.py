@@ -182,6 +182,10 @@ class MemoryEnd:
         inbox = self.inbox
         return inbox.popleft() if inbox else b""
 
+    def pending(self) -> bool:
+        """Whether a datagram waits to be read."""
+        return bool(self.inbox)
+
     def write(self, data: bytes) -> None:
         peer = self.peer
         if peer is not None and not peer.closed:
@@ -475,6 +479,17 @@ class Endpoint:
         if self.commander.statustext or self._statustext or rej.total != rej.reported_total:
             self._drain_statustext(now)
         return handled
+
+    def idle(self) -> bool:
+        """Whether a ``poll`` now would do nothing: no link can have input (only in-process
+        links can tell; any other counts as maybe) and nothing waits to be said."""
+        for link in self.links:
+            pending = getattr(link.transport, "pending", None)
+            if pending is None or pending():
+                return False
+        rej = self.rejected
+        return not (self.commander.statustext or self._statustext
+                    or rej.total != rej.reported_total)
 
     def _receive(self, link: Link, data: bytes, now: float) -> int:
         codec = link.codec

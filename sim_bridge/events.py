@@ -148,6 +148,16 @@ class EventMonitor:
                                               pos, speed))
         return events
 
+    def quiet_until(self, vehicles: list[Vehicle], learner: Vehicle, target: Vehicle | None,
+                    catch_radius_m: float) -> float:
+        """The time before which ``check`` with these arguments answers [] without looking
+        (-inf when it must look now)."""
+        key = (tuple(v.sysid for v in vehicles), learner.sysid,
+               None if target is None else target.sysid, catch_radius_m)
+        if key != self._quiet_key or any(v.airframe.crashed is not None for v in vehicles):
+            return -math.inf
+        return self._quiet_until
+
     def _quiet_time(self, vehicles: list[Vehicle], learner: Vehicle, target: Vehicle | None,
                     catch_radius_m: float, now: float,
                     pos: dict[int, tuple[float, float, float]], speed: dict[int, float]

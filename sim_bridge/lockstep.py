@@ -123,21 +123,47 @@ class LockstepSim:
                 self._loops = tuple(loops)
         return self._fast
 
-    def advance(self, n: int) -> None:
-        """Advance ``n`` physics steps: exactly ``n`` calls of ``step()``."""
+    def advance(self, n: int, stop_after_python_tick: bool = False) -> int:
+        """Advance ``n`` physics steps: exactly ``n`` calls of ``step()``. Returns the steps
+        advanced: ``n``, or with ``stop_after_python_tick`` fewer when a position-loop tick
+        ran in Python (the steps up to the next tick then end the call), for a caller that
+        polls its link after such a tick, as the Python tick may have queued messages."""
         if not self._bind():
             for _ in range(n):
                 self.step()
-            return
+            return n
         vehicles = self.vehicles
         loops = self._loops
-        c_advance = compiled.load().advance  # type: ignore[union-attr]
+        module = compiled.load()
+        assert module is not None
+        c_advance = module.advance
+        done = 0
         while n > 0:
+            if self._fast_ticks and all(v.autopilot.fast_begin() for v in vehicles):
+                for v in vehicles:
+                    v.autopilot._c.set_mode(-1.0, False)  # type: ignore[union-attr]
+                k = module.advance_fast(loops, n, self.steps, self.steps, self.dt,
+                                        vehicles[0].autopilot._div)
+                for v in vehicles:
+                    ap = v.autopilot
+                    af = v.airframe
+                    ap.fast_end()
+                    ap.end_frames(k)
+                    af.motor_commands = ap._c.esc  # type: ignore[union-attr]
+                    af.steps += k
+                    af.time_s = af.steps * af.dt
+                self.steps += k
+                n -= k
+                done += k
+                if n == 0:
+                    break
             k = n
+            python_tick = False
             for v in vehicles:
                 ap = v.autopilot
                 af = v.airframe
-                ap.begin_frames(af)
+                if ap._tick % ap._div == 0:
+                    python_tick |= not ap.begin_tick(af)
                 k = min(k, ap.frames_to_outer)
                 fixed = ap.fixed_esc
                 ap._c.set_mode(-1.0 if fixed is None else fixed,  # type: ignore[union-attr]
@@ -155,6 +181,10 @@ class LockstepSim:
                     af.time_s = af.steps * af.dt
             self.steps += k
             n -= k
+            done += k
+            if python_tick and stop_after_python_tick:
+                break
+        return done
 
     def run(self, seconds: float, every_step: Callable[[], None] | None = None) -> None:
         """Advance by ``seconds`` of simulated time (rounded to whole physics steps)."""

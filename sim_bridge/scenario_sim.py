@@ -77,12 +77,15 @@ class ScenarioSim:
             pilot.update(now)
         self.sim.step()
 
-    def advance(self, n: int) -> None:
+    def advance(self, n: int, stop_after_python_tick: bool = False) -> int:
         """``n`` calls of ``step()``, to the bit: the physics runs in ``LockstepSim.advance``
-        stretches between the steps at which a traffic pilot acts."""
+        stretches between the steps at which a traffic pilot acts. Returns the steps
+        advanced (fewer than ``n`` only with ``stop_after_python_tick``: see
+        ``LockstepSim.advance``)."""
         sim = self.sim
         dt = sim.dt
         traffic = self.traffic
+        done = 0
         while n > 0:
             now = sim.time_s
             for pilot in traffic:
@@ -93,8 +96,12 @@ class ScenarioSim:
                 k = 1
                 while k < n and not any(p.due((steps + k) * dt) for p in traffic):
                     k += 1
-            sim.advance(k)
-            n -= k
+            d = sim.advance(k, stop_after_python_tick)
+            n -= d
+            done += d
+            if d < k:
+                break
+        return done
 
     def run(self, seconds: float) -> None:
         self.advance(int(round(seconds * self.sim.physics_hz)))

@@ -1,6 +1,7 @@
 """Gymnasium environments: API conformance, determinism, observation and reward pieces,
 scripted baselines, bad configuration."""
 
+import dataclasses
 import math
 
 import gymnasium as gym
@@ -343,3 +344,81 @@ def test_bench_reports_every_figure_on_one_core():
                                    "observation", "reward"}
     assert sum(e["breakdown"].values()) == pytest.approx(1.0)
     assert e["renderer"] in ("raster", "open3d")
+
+
+def test_compiled_ticks_and_quiet_stretches_change_nothing(monkeypatch):
+    """An env flown with the compiled OFFBOARD ticks and multi-tick stretches (polls and event
+    checks that would do nothing skipped) against the same env flown tick by tick in Python:
+    identical observations, rewards, infos and every MAVLink frame the endpoint sent, at the
+    same simulated time (a tlog of the link)."""
+    import io
+
+    from autopilot_emulator.tlog import TlogWriter
+    from sim_bridge.envs.core import MavlinkPilotEnv
+    from sim_bridge.lockstep import LockstepSim
+
+    def episode(reference: bool):
+        if reference:
+            orig = LockstepSim.__init__
+
+            def python_ticks(self, *a, **k):
+                orig(self, *a, **k)
+                self.fast_ticks = False
+
+            monkeypatch.setattr(LockstepSim, "__init__", python_ticks)
+            monkeypatch.setattr(MavlinkPilotEnv, "_quiet_stretch",
+                                lambda self, i, j, *rest: j)
+        env = _make("thesis/ch7-3d-moving").unwrapped
+        env.config = dataclasses.replace(env.config, max_steps=25)
+        rng = np.random.default_rng(3)
+        o, info = env.reset(seed=4)
+        log = io.BytesIO()  # every frame the endpoint sends, with its simulated time
+        env.endpoint.links[0].tlog = TlogWriter(log)
+        trace = [(o["image"].tobytes(), o["scalars"].tobytes(), repr(info))]
+        for _ in range(25):
+            o, r, term, trunc, info = env.step(int(rng.integers(env.action_space.n)))
+            trace.append((o["image"].tobytes(), o["scalars"].tobytes(), r, repr(info)))
+            if term or trunc:
+                break
+        env.endpoint.links[0].tlog.flush()
+        frames = log.getvalue()
+        monkeypatch.undo()
+        return trace, frames, env
+
+    got, got_frames, env = episode(False)
+    want, want_frames, _ = episode(True)
+    assert len(got) > 5 and got == want
+    assert got_frames == want_frames and len(got_frames) > 1000
+
+
+def test_endpoint_idle_only_when_a_poll_would_do_nothing():
+    from autopilot_emulator.mavlink_client import MavClient
+    from autopilot_emulator.mavlink_endpoint import MemoryLink
+    from sim_bridge.bridge import SimLoop, build_scenario
+
+    loop = SimLoop(build_scenario("hover"))
+    ep = loop.endpoint(1)
+    mem = MemoryLink()
+    ep.add_link(mem.vehicle, "quiet")
+    assert ep.idle()
+    MavClient(mem.client).heartbeat()
+    assert not ep.idle()  # a datagram waits
+    ep.poll(loop.sim.time_s)
+    assert ep.idle()
+    ep.announce("hello")
+    assert not ep.idle()  # a STATUSTEXT waits
+    ep.poll(loop.sim.time_s)
+    assert ep.idle()
+
+    class Socketish:  # a transport that cannot tell whether input waits
+        def read(self) -> bytes:
+            return b""
+
+        def write(self, data: bytes) -> None:
+            pass
+
+        def close(self) -> None:
+            pass
+
+    ep.add_link(Socketish(), "quiet")  # type: ignore[arg-type]
+    assert not ep.idle()

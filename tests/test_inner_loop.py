@@ -221,14 +221,20 @@ def _offboard_mission(fast: bool) -> tuple[list[tuple[float, ...]], dict[str, in
     f.sim.fast_ticks = fast
     ap = f.v.autopilot
     counts = {"fast": 0, "python": 0}
-    original = ap._fast_tick
+    fast_end, outer = ap.fast_end, ap._outer
 
-    def counted(*args: object) -> bool:
-        done = original(*args)  # type: ignore[arg-type]
-        counts["fast" if done else "python"] += 1
+    def counted_end() -> int:
+        ticks = fast_end()
+        counts["fast"] += ticks
+        return ticks
+
+    def counted_outer(io: object) -> bool:
+        done = outer(io)  # type: ignore[arg-type]
+        counts["python"] += not done
         return done
 
-    ap._fast_tick = counted  # type: ignore[method-assign]
+    ap.fast_end = counted_end  # type: ignore[method-assign]
+    ap._outer = counted_outer  # type: ignore[method-assign]
     af = f.v.airframe
     trace: list[tuple[float, ...]] = []
 
@@ -266,9 +272,27 @@ def test_compiled_offboard_tick_flies_exactly_as_the_python_tick() -> None:
     Python."""
     ref, ref_counts, _ = _offboard_mission(fast=False)
     got, counts, f = _offboard_mission(fast=True)
-    assert ref_counts == {"fast": 0, "python": 0}
+    assert ref_counts["fast"] == 0 and ref_counts["python"] > 1000
     assert len(got) == len(ref)
     for i, (a, b) in enumerate(zip(got, ref, strict=True)):
         assert a == b, f"trace differs at {i / 10:.1f} s"
     assert counts["fast"] > 800 and counts["python"] > 0
     assert f.cmd.landed
+
+
+@needs_compiler
+def test_advance_stops_after_a_python_tick_only_when_asked() -> None:
+    """OFFBOARD flight runs whole stretches compiled; a vehicle in LOITER has its ticks in
+    Python, and ``stop_after_python_tick`` then ends the call at the next tick."""
+    f = Flight(inner_loop="compiled")
+    f.takeoff(5.0)  # LOITER: Python ticks
+    to_tick = -f.sim.steps % 5  # steps to the next tick (the take-off ran step by step)
+    assert f.sim.advance(25, stop_after_python_tick=True) == to_tick + 5
+    assert f.sim.advance(25) == 25
+    for _ in range(3):
+        f.setpoint(PositionTarget.velocity_ned(1.0, 0.0, 0.0))
+        f.sim.run(0.1)
+    assert f.set_mode(NavState.OFFBOARD).accepted
+    f.setpoint(PositionTarget.velocity_ned(1.0, 0.0, 0.0))
+    f.sim.advance(5)  # the switch's first tick
+    assert f.sim.advance(20, stop_after_python_tick=True) == 20

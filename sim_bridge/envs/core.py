@@ -214,16 +214,45 @@ class MavlinkPilotEnv(gym.Env):  # type: ignore[type-arg]
                     ep.send_telemetry(now)
             # Up to the next step with anything to do here (ScenarioSim.advance runs the
             # traffic pilots at their own steps, exactly as step() would).
-            j = min(n, i - i % every_sp + every_sp, i - i % poll_every + poll_every)
+            next_sp = min(n, i - i % every_sp + every_sp)
+            j = min(next_sp, i - i % poll_every + poll_every)
             if check_events:
                 j = min(j, i - i % EVENT_CHECK_STEPS + EVENT_CHECK_STEPS)
-            ss.advance(j - i)
-            i = j
+            if j < next_sp and ep.idle():
+                j = self._quiet_stretch(i, j, next_sp, poll_every, check_events)
+            # Stops early after a position-loop tick run in Python (it may have queued
+            # messages for the next poll); every other poll and event check it passes would
+            # have done nothing (the link idle, no event possible yet).
+            i += ss.advance(j - i, stop_after_python_tick=True)
             if check_events and i % EVENT_CHECK_STEPS == 0:
                 out = self._classify(ss.events())
                 if out.outcome is not None:
                     break
         return out
+
+    def _quiet_stretch(self, i: int, j: int, end: int, poll_every: int,
+                       check_events: bool) -> int:
+        """The furthest step in (j, end] the stretch from step i may run to: before the
+        telemetry falls due and (when checking events) before an event can have occurred."""
+        ss = self.ss
+        assert ss is not None
+        sim = ss.sim
+        steps0, dt = sim.steps, sim.dt
+        due = self.endpoint.next_telemetry_s
+        quiet = (ss.monitor.quiet_until(sim.vehicles, ss.learner, ss.target,
+                                        ss.scenario.catch_radius_m)
+                 if check_events else math.inf)
+        while j < end:
+            t = (steps0 + j - i) * dt  # sim.time_s at step j, as it will read
+            if j % poll_every == 0 and t >= due:
+                break  # the telemetry check at this poll would send
+            if check_events and j % EVENT_CHECK_STEPS == 0 and t >= quiet:
+                break  # the event check here must look
+            nxt = j - j % poll_every + poll_every
+            if check_events:
+                nxt = min(nxt, j - j % EVENT_CHECK_STEPS + EVENT_CHECK_STEPS)
+            j = min(end, nxt)
+        return j
 
     def _read_telemetry(self) -> None:
         """REQUEST_MESSAGE for position and attitude; decode the replies."""
