@@ -45,25 +45,30 @@ static int clip_near(const V3 *p, int n, V3 *out) {
 }
 
 /* rasterize(vertices, triangles, r_wc, t, fx, fy, cx, cy, top, left, height, width,
- *           depth_out, tri_out)
+ *           depth_out, tri_out, groups)
+ *   groups: float64 (G, 6) rows (first triangle, triangle count, centre n e d, radius): the
+ *   triangles of a group lie within its sphere, and a group whose sphere is outside the view
+ *   is skipped whole (may be empty: every triangle tested);
  *   vertices: float64 (Nv, 3) world NED; triangles: int32 (Nt, 3);
  *   r_wc: 9 floats, world-from-camera rotation row-major; t: camera position (3 floats);
  *   depth_out: float32 (height * width), the range along each pixel's ray (inf: no hit);
  *   tri_out: int32 (height * width), the triangle hit (-1: none). */
 static PyObject *rasterize(PyObject *module, PyObject *args) {
-    Py_buffer vb, tb, db, ob;
+    Py_buffer vb, tb, db, ob, gb;
     double r[9], t[3], fx, fy, cx, cy;
     int top, left, h, w;
-    if (!PyArg_ParseTuple(args, "y*y*(ddddddddd)(ddd)ddddiiiiw*w*", &vb, &tb, &r[0], &r[1],
+    if (!PyArg_ParseTuple(args, "y*y*(ddddddddd)(ddd)ddddiiiiw*w*y*", &vb, &tb, &r[0], &r[1],
                           &r[2], &r[3], &r[4], &r[5], &r[6], &r[7], &r[8], &t[0], &t[1], &t[2],
-                          &fx, &fy, &cx, &cy, &top, &left, &h, &w, &db, &ob))
+                          &fx, &fy, &cx, &cy, &top, &left, &h, &w, &db, &ob, &gb))
         return NULL;
     PyObject *result = NULL;
     V3 *cam = NULL;
     double *xs = NULL, *ys = NULL;
     Py_ssize_t nv = vb.len / (Py_ssize_t)(3 * sizeof(double));
     Py_ssize_t nt = tb.len / (Py_ssize_t)(3 * sizeof(int));
-    if (vb.len != nv * 3 * (Py_ssize_t)sizeof(double) ||
+    Py_ssize_t ng = gb.len / (Py_ssize_t)(6 * sizeof(double));
+    if (gb.len != ng * 6 * (Py_ssize_t)sizeof(double) ||
+        vb.len != nv * 3 * (Py_ssize_t)sizeof(double) ||
         tb.len != nt * 3 * (Py_ssize_t)sizeof(int) || h < 1 || w < 1 ||
         db.len != (Py_ssize_t)h * w * (Py_ssize_t)sizeof(float) ||
         ob.len != (Py_ssize_t)h * w * (Py_ssize_t)sizeof(int) || !(fx > 0.0) || !(fy > 0.0)) {
@@ -95,11 +100,32 @@ static PyObject *rasterize(PyObject *module, PyObject *args) {
     int finite = isfinite(fx) && isfinite(fy) && isfinite(cx) && isfinite(cy);
     for (int i = 0; i < 9; i++) finite = finite && isfinite(r[i]);
     for (int i = 0; i < 3; i++) finite = finite && isfinite(t[i]);
-    if (!finite) nt = 0; /* a non-finite pose sees nothing */
+    if (!finite) nt = ng = 0; /* a non-finite pose sees nothing */
     /* The view frustum of the window: x / z within [x0, x1], y / z within [y0, y1]. */
     double x0 = (left - cx) / fx, x1 = (left + w - cx) / fx;
     double y0 = (top - cy) / fy, y1 = (top + h - cy) / fy;
-    for (Py_ssize_t k = 0; k < nt; k++) {
+    /* Unit normals of the four side planes (through the camera; outside: n . p > 0). */
+    double nx1 = 1.0 / sqrt(1.0 + x1 * x1), nx0 = 1.0 / sqrt(1.0 + x0 * x0);
+    double ny1 = 1.0 / sqrt(1.0 + y1 * y1), ny0 = 1.0 / sqrt(1.0 + y0 * y0);
+    const double *grp = (const double *)gb.buf;
+    for (Py_ssize_t gi = 0; gi < (ng > 0 ? ng : 1); gi++) {
+      Py_ssize_t first = 0, count = nt;
+      if (ng > 0) { /* a group whose bounding sphere is outside the view is skipped whole */
+        const double *g = grp + 6 * gi;
+        if (!(g[0] >= 0.0 && g[1] >= 0.0 && g[0] + g[1] <= (double)nt)) {
+            PyErr_SetString(PyExc_ValueError, "rasterize: a group outside the triangles");
+            goto done;
+        }
+        first = (Py_ssize_t)g[0];
+        count = (Py_ssize_t)g[1];
+        double dx = g[2] - t[0], dy = g[3] - t[1], dz = g[4] - t[2], rad = g[5];
+        double gx = r[0] * dx + r[3] * dy + r[6] * dz, gy = r[1] * dx + r[4] * dy + r[7] * dz;
+        double gz = r[2] * dx + r[5] * dy + r[8] * dz;
+        if (gz + rad < NEAR || (gx - x1 * gz) * nx1 > rad || (x0 * gz - gx) * nx0 > rad ||
+            (gy - y1 * gz) * ny1 > rad || (y0 * gz - gy) * ny0 > rad)
+            continue;
+      }
+      for (Py_ssize_t k = first; k < first + count; k++) {
         int ia = tri[3 * k], ib = tri[3 * k + 1], ic = tri[3 * k + 2];
         if (ia < 0 || ib < 0 || ic < 0 || ia >= nv || ib >= nv || ic >= nv) {
             PyErr_SetString(PyExc_ValueError, "rasterize: triangle index out of range");
@@ -163,6 +189,7 @@ static PyObject *rasterize(PyObject *module, PyObject *args) {
             }
         }
     }
+    }
     result = Py_None;
     Py_INCREF(result);
 done:
@@ -173,6 +200,7 @@ done:
     PyBuffer_Release(&tb);
     PyBuffer_Release(&db);
     PyBuffer_Release(&ob);
+    PyBuffer_Release(&gb);
     return result;
 }
 

@@ -53,15 +53,24 @@ class RasterScene:
     normal; vertices rounded to float32 as open3d's scene holds them, then kept in double."""
 
     def __init__(self, meshes: list[tuple[np.ndarray, np.ndarray]]) -> None:
-        verts, tris, gids = [], [], []
-        offset = 0
+        verts, tris, gids, groups = [], [], [], []
+        offset = first = 0
         for gid, (v, t) in enumerate(meshes):
             v = np.asarray(v, np.float32).astype(np.float64).reshape(-1, 3)
             t = np.asarray(t, np.int64).reshape(-1, 3)
             verts.append(v)
             tris.append(t + offset)
             gids.append(np.full(len(t), gid, np.int32))
+            if len(t):
+                used = v[np.unique(t)]
+                lo, hi = used.min(axis=0), used.max(axis=0)
+                centre = (lo + hi) / 2.0
+                radius = float(np.linalg.norm(used - centre, axis=1).max()) * (1 + 1e-9) + 1e-6
+                groups.append((first, len(t), *centre, radius))
+            first += len(t)
             offset += len(v)
+        self.groups = np.ascontiguousarray(np.array(groups, np.float64).reshape(-1, 6))
+        """Per mesh: (first triangle, count, bounding-sphere centre, radius), for culling."""
         self.vertices = np.ascontiguousarray(np.concatenate(verts) if verts
                                              else np.zeros((0, 3)), np.float64)
         self.triangles = np.ascontiguousarray(np.concatenate(tris) if tris
@@ -97,5 +106,5 @@ class RasterScene:
         module.rasterize(self.vertices, self.triangles,
                          tuple(float(x) for x in np.asarray(r_wc, float).ravel()),
                          tuple(float(x) for x in np.asarray(t, float).ravel()),
-                         fx, fy, cx, cy, top, left, h, w, depth, hit)
+                         fx, fy, cx, cy, top, left, h, w, depth, hit, self.groups)
         return depth, hit
