@@ -67,8 +67,9 @@ class EventMonitor:
     """Checks events, skipping what provably cannot have happened.
 
     Per drone it remembers until when no static obstacle can be within reach (``reach_time_s``
-    of the gap at the last mesh query, with the speed then): the exact mesh query runs only
-    when a drone may be near something. After a check with no event it also bounds the time
+    of the gap at the last look, with the speed then); a look measures the gap to the nearest
+    obstacle's bounding box, and only a drone within reach of a box gets the exact mesh
+    query. After a check with no event it also bounds the time
     before *any* event can occur (the nearest obstacle, geofence wall, ground margin, other
     drone and catch radius, each covered at the speeds then plus the acceleration bound) and
     answers checks before then with no events, unless an airframe reports a crash.
@@ -81,6 +82,9 @@ class EventMonitor:
         self._quiet_key: tuple[object, ...] = ()
         """What the bound was computed for (drones, learner, target, catch radius)."""
         self.queries = 0
+        """Exact mesh queries."""
+        self.looks = 0
+        """Checks that measured the gap to the obstacles (bounding boxes, then maybe mesh)."""
         self.skipped = 0
         """Checks answered by the bound alone."""
 
@@ -107,15 +111,26 @@ class EventMonitor:
             events.append(Event("catch", "target", learner.sysid, lp, now, target.sysid))
         due = [v for v in vehicles if now >= self._safe_until.get(v.sysid, -math.inf)]
         if due:
-            self.queries += 1
-            dist, cats = world.nearest_obstacle(np.array([pos[v.sysid] for v in due]))
-            for v, d, c in zip(due, dist, cats, strict=True):
-                if d < DRONE_RADIUS_M:
-                    events.append(Event("collision", c, v.sysid, pos[v.sysid], now,
-                                        detail=f"{d:.2f} m"))
+            self.looks += 1
+            # The bounding boxes first: the mesh is queried only for a drone near one.
+            bound = world.obstacle_distance_lower_bound(np.array([pos[v.sysid] for v in due]))
+            near = []
+            for v, b in zip(due, bound, strict=True):
+                if b < DRONE_RADIUS_M:
+                    near.append(v)
                 else:
                     self._safe_until[v.sysid] = now + reach_time_s(
-                        float(d) - DRONE_RADIUS_M, speed[v.sysid])
+                        float(b) - DRONE_RADIUS_M, speed[v.sysid])
+            if near:
+                self.queries += 1
+                dist, cats = world.nearest_obstacle(np.array([pos[v.sysid] for v in near]))
+                for v, d, c in zip(near, dist, cats, strict=True):
+                    if d < DRONE_RADIUS_M:
+                        events.append(Event("collision", c, v.sysid, pos[v.sysid], now,
+                                            detail=f"{d:.2f} m"))
+                    else:
+                        self._safe_until[v.sysid] = now + reach_time_s(
+                            float(d) - DRONE_RADIUS_M, speed[v.sysid])
         for v in vehicles:
             p = pos[v.sysid]
             crash = v.airframe.crashed

@@ -135,6 +135,7 @@ class World:
     def __post_init__(self) -> None:
         self._scene: o3d.t.geometry.RaycastingScene | None = None
         self._raster: RasterScene | None = None
+        self._obstacle_boxes: tuple[np.ndarray, np.ndarray] | None = None
         self._obstacle_scene: o3d.t.geometry.RaycastingScene | None = None
         self._obstacle_cats: list[str] = []
         self.geometry_category: list[str] = []
@@ -147,6 +148,7 @@ class World:
         self.meshes.append(WorldMesh(category, colour or category, mesh))
         self._scene = None
         self._raster = None
+        self._obstacle_boxes = None
         self._obstacle_scene = None
 
     def index_geometries(self) -> None:
@@ -207,6 +209,24 @@ class World:
         dist = np.linalg.norm(res["points"].numpy() - pts, axis=1)
         cats = [self._obstacle_cats[g] for g in res["geometry_ids"].numpy()]
         return dist, cats
+
+    def obstacle_distance_lower_bound(self, points_ned: np.ndarray) -> np.ndarray:
+        """A lower bound on ``nearest_obstacle``'s distance for each point, far cheaper: the
+        distance to the nearest collidable mesh's axis-aligned bounding box (0 inside one;
+        inf with no obstacles)."""
+        pts = np.asarray(points_ned, float).reshape(-1, 3)
+        if self._obstacle_boxes is None:
+            boxes = [np.asarray(wm.mesh.vertices) for wm in self.meshes
+                     if wm.category in COLLIDABLE and len(wm.mesh.vertices)]
+            # float32 vertices as the query scene holds them, widened a hair for rounding
+            lo = np.array([b.astype(np.float32).min(axis=0) for b in boxes]).reshape(-1, 3)
+            hi = np.array([b.astype(np.float32).max(axis=0) for b in boxes]).reshape(-1, 3)
+            self._obstacle_boxes = (lo.astype(float) - 1e-4, hi.astype(float) + 1e-4)
+        lo, hi = self._obstacle_boxes
+        if not len(lo):
+            return np.full(len(pts), np.inf)
+        gap = np.maximum(np.maximum(lo[None] - pts[:, None], pts[:, None] - hi[None]), 0.0)
+        return np.sqrt((gap * gap).sum(axis=2)).min(axis=1)
 
     def inside_obstacle(self, points_ned: np.ndarray) -> np.ndarray:
         """True for points inside a closed collidable mesh (houses, trees, cars, poles)."""

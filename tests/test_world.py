@@ -400,7 +400,8 @@ def test_skipped_obstacle_queries_miss_no_collision():
                     mon._quiet_until = -math.inf
                 events = mon.check(ss.sim.vehicles, ss.learner, None, 0.5, ss.time_s)
                 if events:
-                    return events[0], mon.queries
+                    assert 1 <= mon.queries <= mon.looks  # the mesh only near the house
+                    return events[0], mon.looks
             ss.step()
         raise AssertionError("no collision")
 
@@ -532,3 +533,18 @@ def test_compiled_renderer_survives_degenerate_input():
     for bad in ((math.inf, 0.0, -5.0), (math.nan, 0.0, -5.0)):
         frame = PinholeCamera(renderer="raster").render(world, bad, quat_from_euler(0, 0, 3.1))
         assert (frame.category == -1).all()
+
+
+def test_obstacle_bounding_boxes_bound_the_mesh_distance_from_below():
+    """The event monitor's cheap look (distance to the nearest obstacle's bounding box) never
+    exceeds the exact mesh distance, and is not far below it on average."""
+    world = build_world(Geofence(), NeighbourhoodLayout(rows=4, trees=50), 3)
+    rng = np.random.default_rng(0)
+    pts = np.c_[rng.uniform(-70, 150, 3000), rng.uniform(-70, 20, 3000),
+                -rng.uniform(0, 15, 3000)]
+    exact, _ = world.nearest_obstacle(pts)
+    bound = world.obstacle_distance_lower_bound(pts)
+    assert (bound <= exact + 1e-6).all()
+    assert np.mean(bound / np.maximum(exact, 1e-9)) > 0.6
+    empty = build_world(Geofence(), None, 0)
+    assert np.isinf(empty.obstacle_distance_lower_bound(pts[:3])).all()
