@@ -331,8 +331,8 @@ class PinholeCamera:
         v1, u1 = min(top + h, win[0] + win[2]), min(left + w, win[1] + win[3])
         if u0 >= u1 or v0 >= v1:
             return None
-        cols, rows = np.meshgrid(np.arange(u0 - left, u1 - left), np.arange(v0 - top, v1 - top))
-        idx = (rows * w + cols).ravel()
+        idx = (np.arange(v0 - top, v1 - top)[:, None] * w
+               + np.arange(u0 - left, u1 - left)[None, :]).ravel()
         r_wb = _rot_from_quat(dq)
         rays = np.empty((len(idx), 6), np.float32)
         rays[:, :3] = (t - np.asarray(dpos)) @ r_wb

@@ -204,7 +204,50 @@ done:
     return result;
 }
 
+/* box_distance(lo, hi, points, out): for each point (float64 (N, 3)) the distance to the
+ * nearest of the axis-aligned boxes lo[i]..hi[i] (float64 (B, 3) each), 0 inside one, inf
+ * with none, into out (float64 (N,)). */
+static PyObject *box_distance(PyObject *module, PyObject *args) {
+    Py_buffer lb, hb, pb, ob;
+    if (!PyArg_ParseTuple(args, "y*y*y*w*", &lb, &hb, &pb, &ob)) return NULL;
+    PyObject *result = NULL;
+    Py_ssize_t nb = lb.len / (Py_ssize_t)(3 * sizeof(double));
+    Py_ssize_t np_ = pb.len / (Py_ssize_t)(3 * sizeof(double));
+    if (lb.len != hb.len || lb.len != nb * 3 * (Py_ssize_t)sizeof(double) ||
+        pb.len != np_ * 3 * (Py_ssize_t)sizeof(double) ||
+        ob.len != np_ * (Py_ssize_t)sizeof(double)) {
+        PyErr_SetString(PyExc_ValueError, "box_distance: buffer sizes do not match");
+        goto done;
+    }
+    const double *lo = (const double *)lb.buf, *hi = (const double *)hb.buf;
+    const double *p = (const double *)pb.buf;
+    double *out = (double *)ob.buf;
+    for (Py_ssize_t i = 0; i < np_; i++) {
+        double best = INFINITY;
+        for (Py_ssize_t b = 0; b < nb; b++) {
+            double d2 = 0.0;
+            for (int a = 0; a < 3; a++) {
+                double x = p[3 * i + a], g = lo[3 * b + a] - x;
+                if (g < x - hi[3 * b + a]) g = x - hi[3 * b + a];
+                if (g > 0.0) d2 += g * g;
+            }
+            if (d2 < best) best = d2;
+        }
+        out[i] = sqrt(best);
+    }
+    result = Py_None;
+    Py_INCREF(result);
+done:
+    PyBuffer_Release(&lb);
+    PyBuffer_Release(&hb);
+    PyBuffer_Release(&pb);
+    PyBuffer_Release(&ob);
+    return result;
+}
+
 static PyMethodDef module_methods[] = {
+    {"box_distance", box_distance, METH_VARARGS,
+     "box_distance(lo, hi, points, out): distance of each point to the nearest box"},
     {"rasterize", rasterize, METH_VARARGS,
      "rasterize(vertices, triangles, r_wc, t, fx, fy, cx, cy, top, left, height, width, "
      "depth_out, tri_out): nearest triangle and range along each pixel's ray"},

@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import open3d as o3d
 
+from sim_bridge import raster
 from sim_bridge.raster import RasterScene
 
 CATEGORIES = ("ground", "road", "house", "tree", "car", "pole", "cable")
@@ -221,10 +222,16 @@ class World:
             # float32 vertices as the query scene holds them, widened a hair for rounding
             lo = np.array([b.astype(np.float32).min(axis=0) for b in boxes]).reshape(-1, 3)
             hi = np.array([b.astype(np.float32).max(axis=0) for b in boxes]).reshape(-1, 3)
-            self._obstacle_boxes = (lo.astype(float) - 1e-4, hi.astype(float) + 1e-4)
+            self._obstacle_boxes = (np.ascontiguousarray(lo.astype(float) - 1e-4),
+                                    np.ascontiguousarray(hi.astype(float) + 1e-4))
         lo, hi = self._obstacle_boxes
         if not len(lo):
             return np.full(len(pts), np.inf)
+        module = raster.load()
+        if module is not None:
+            out = np.empty(len(pts))
+            module.box_distance(lo, hi, np.ascontiguousarray(pts), out)
+            return out
         gap = np.maximum(np.maximum(lo[None] - pts[:, None], pts[:, None] - hi[None]), 0.0)
         return np.sqrt((gap * gap).sum(axis=2)).min(axis=1)
 

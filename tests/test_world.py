@@ -535,9 +535,12 @@ def test_compiled_renderer_survives_degenerate_input():
         assert (frame.category == -1).all()
 
 
-def test_obstacle_bounding_boxes_bound_the_mesh_distance_from_below():
+def test_obstacle_bounding_boxes_bound_the_mesh_distance_from_below(monkeypatch):
     """The event monitor's cheap look (distance to the nearest obstacle's bounding box) never
-    exceeds the exact mesh distance, and is not far below it on average."""
+    exceeds the exact mesh distance, and is not far below it on average; the numpy path
+    (no compiler) gives the same figures as the compiled one."""
+    from sim_bridge import raster
+
     world = build_world(Geofence(), NeighbourhoodLayout(rows=4, trees=50), 3)
     rng = np.random.default_rng(0)
     pts = np.c_[rng.uniform(-70, 150, 3000), rng.uniform(-70, 20, 3000),
@@ -546,5 +549,8 @@ def test_obstacle_bounding_boxes_bound_the_mesh_distance_from_below():
     bound = world.obstacle_distance_lower_bound(pts)
     assert (bound <= exact + 1e-6).all()
     assert np.mean(bound / np.maximum(exact, 1e-9)) > 0.6
+    monkeypatch.setattr(raster, "_module", None)
+    monkeypatch.setattr(raster, "_error", "no C compiler")
+    np.testing.assert_allclose(world.obstacle_distance_lower_bound(pts), bound, rtol=1e-12)
     empty = build_world(Geofence(), None, 0)
     assert np.isinf(empty.obstacle_distance_lower_bound(pts[:3])).all()
