@@ -24,7 +24,7 @@ import warnings
 from typing import Any, Protocol
 
 from autopilot_emulator import compiled
-from autopilot_emulator.commander import Commander, ControlSetpoint, VehicleEstimate
+from autopilot_emulator.commander import Commander, VehicleEstimate
 from autopilot_emulator.control import (
     AttitudeController,
     PositionController,
@@ -92,7 +92,6 @@ class Autopilot:
         self.mixer = QuadXMixer(self.params["THR_MDL_FAC"])
         self.params.subscribe(self._on_param)
         self._tick = 0
-        self.setpoint = ControlSetpoint("off")
         self.q_sp: Quat = (1.0, 0.0, 0.0, 0.0)
         self.thrust = 0.0
         self.yawspeed = 0.0
@@ -215,7 +214,7 @@ class Autopilot:
             cmd.on_crash(crash, now)
         yaw = wrap_pi(yaw)
         est = VehicleEstimate((n, e, d), (vn, ve, vd), roll, pitch, yaw)
-        self.setpoint = sp = cmd.update(now, self.position_dt, est)
+        sp = cmd.update(now, self.position_dt, est)
         kind = sp.kind
         if kind == "off" or kind == "idle":
             self._fixed_esc = 0.0 if kind == "off" else ARMED_IDLE_ESC
@@ -258,9 +257,10 @@ class Autopilot:
         and airframe's tick state handed over; False: its ticks run in Python."""
         af = self._fast_io
         cmd = self.commander
-        if (af is None or cmd.nav_state is not NavState.OFFBOARD or not cmd.armed
-                or cmd.landed or cmd.crashed is not None or af.crashed is not None):
-            return False
+        if (af is None or self._fixed_esc is not None or cmd.nav_state is not NavState.OFFBOARD
+                or not cmd.armed or cmd.landed or cmd.crashed is not None
+                or af.crashed is not None):
+            return False  # (fixed ESC: off or idle since the last tick, till the next)
         sp = cmd._offboard_sp
         if sp is None:
             return False

@@ -126,11 +126,15 @@ class LockstepSim:
     def advance(self, n: int, stop_after_python_tick: bool = False) -> int:
         """Advance ``n`` physics steps: exactly ``n`` calls of ``step()``. Returns the steps
         advanced: ``n``, or with ``stop_after_python_tick`` fewer when a position-loop tick
-        ran in Python (the steps up to the next tick then end the call), for a caller that
-        polls its link after such a tick, as the Python tick may have queued messages."""
+        ran in Python: the call then ends one step after it, for a caller that polls its link
+        or checks events after such a tick (it may have queued messages, crashed, landed)."""
         if not self._bind():
-            for _ in range(n):
+            ap0 = self.vehicles[0].autopilot if self.vehicles else None
+            for k in range(n):
+                tick = ap0 is not None and ap0._tick % ap0._div == 0
                 self.step()
+                if tick and stop_after_python_tick:
+                    return k + 1
             return n
         vehicles = self.vehicles
         loops = self._loops
@@ -168,6 +172,8 @@ class LockstepSim:
                 fixed = ap.fixed_esc
                 ap._c.set_mode(-1.0 if fixed is None else fixed,  # type: ignore[union-attr]
                                af.crashed is not None)
+            if python_tick and stop_after_python_tick:
+                k = 1
             c_advance(loops, k, self.steps)
             for v in vehicles:
                 ap = v.autopilot

@@ -422,3 +422,48 @@ def test_endpoint_idle_only_when_a_poll_would_do_nothing():
 
     ep.add_link(Socketish(), "quiet")  # type: ignore[arg-type]
     assert not ep.idle()
+
+
+@pytest.mark.parametrize(("lead_s", "backend"), [(0.012, "auto"), (0.02, "python")])
+def test_env_stretches_exact_when_misaligned_and_on_the_python_backend(
+        monkeypatch, lead_s, backend):
+    """The env's stretches with the position-loop ticks out of step with its polls (a flight
+    starting 3 physics steps off a tick), and on the Python control backend (every tick in
+    Python): a descent to landing gives the same link tlog (STATUSTEXT 'Landing detected' at
+    the same simulated time), the same landing and disarm, as flying tick by tick (found in
+    review: a stretch had run on to the next tick and skipped the poll before it)."""
+    import io
+
+    from autopilot_emulator.messages import PositionTarget
+    from autopilot_emulator.tlog import TlogWriter
+    from sim_bridge.envs.core import MavlinkPilotEnv
+    from sim_bridge.lockstep import LockstepSim
+
+    if backend == "python":
+        monkeypatch.setenv("COUNTERDRONE_INNER_LOOP", "python")
+
+    def flight(reference: bool):
+        with monkeypatch.context() as m:
+            if reference:
+                orig = LockstepSim.__init__
+
+                def python_ticks(self, *a, **k):
+                    orig(self, *a, **k)
+                    self.fast_ticks = False
+
+                m.setattr(LockstepSim, "__init__", python_ticks)
+                m.setattr(MavlinkPilotEnv, "_quiet_stretch", lambda self, i, j, *rest: j)
+            env = _make("thesis/ch7-3d-moving").unwrapped
+            env.reset(seed=4)
+            log = io.BytesIO()
+            env.endpoint.links[0].tlog = TlogWriter(log)
+            st = env.state
+            env._fly(PositionTarget.position_ned(*st.pos, yaw=st.yaw), lead_s)
+            env._fly(PositionTarget.velocity_ned(0.0, 0.0, 1.0, yaw=st.yaw), 8.0)
+            env.endpoint.links[0].tlog.flush()
+            cmd = env.ss.learner.commander
+            return log.getvalue(), cmd.landed, cmd.armed, env.ss.sim.steps
+
+    got, want = flight(False), flight(True)
+    assert want[1] and not want[2]  # landed and auto-disarmed in both
+    assert got == want

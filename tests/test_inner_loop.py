@@ -283,11 +283,11 @@ def test_compiled_offboard_tick_flies_exactly_as_the_python_tick() -> None:
 @needs_compiler
 def test_advance_stops_after_a_python_tick_only_when_asked() -> None:
     """OFFBOARD flight runs whole stretches compiled; a vehicle in LOITER has its ticks in
-    Python, and ``stop_after_python_tick`` then ends the call at the next tick."""
+    Python, and ``stop_after_python_tick`` then ends the call one step after the tick."""
     f = Flight(inner_loop="compiled")
     f.takeoff(5.0)  # LOITER: Python ticks
     to_tick = -f.sim.steps % 5  # steps to the next tick (the take-off ran step by step)
-    assert f.sim.advance(25, stop_after_python_tick=True) == to_tick + 5
+    assert f.sim.advance(25, stop_after_python_tick=True) == to_tick + 1
     assert f.sim.advance(25) == 25
     for _ in range(3):
         f.setpoint(PositionTarget.velocity_ned(1.0, 0.0, 0.0))
@@ -296,3 +296,42 @@ def test_advance_stops_after_a_python_tick_only_when_asked() -> None:
     f.setpoint(PositionTarget.velocity_ned(1.0, 0.0, 0.0))
     f.sim.advance(5)  # the switch's first tick
     assert f.sim.advance(20, stop_after_python_tick=True) == 20
+
+
+@needs_compiler
+def test_rearmed_between_ticks_keeps_the_motors_off_till_the_next_tick() -> None:
+    """A vehicle force-disarmed in the air and force-armed again between two ticks (still
+    OFFBOARD) keeps its ESCs at 0 until its next tick, compiled ticks or not (found in
+    review: the compiled stretch had run the controlled inner loop at once)."""
+    from sim_bridge.airframe import AirframeConfig
+    from sim_bridge.lockstep import LockstepSim
+
+    def run(fast: bool) -> list[tuple[float, ...]]:
+        sim = LockstepSim()
+        sim.fast_ticks = fast
+        v = sim.add_vehicle(AirframeConfig(start_alt_m=20.0), airborne=True)
+        cmd = v.commander
+
+        def sp() -> None:
+            cmd.set_position_target(PositionTarget.velocity_ned(0, 0, 0, yaw=0.0), sim.time_s)
+
+        sp()
+        assert cmd.set_mode(NavState.OFFBOARD, sim.time_s).accepted
+        sim.advance(50)
+        sp()
+        cmd.disarm(sim.time_s, force=True)
+        sim.advance(5)  # one tick: motors off
+        sim.advance(2)  # between ticks
+        sp()
+        cmd.arm(sim.time_s, force=True)
+        trace = []
+        for _ in range(3):
+            sim.advance(1)
+            trace.append(v.airframe.motor_commands)
+        sim.advance(200)
+        trace.append(v.airframe.read_position_velocity())
+        return trace
+
+    python, fast = run(False), run(True)
+    assert python[:3] == [(0.0, 0.0, 0.0, 0.0)] * 3
+    assert fast == python
