@@ -63,7 +63,7 @@ static PyObject *rasterize(PyObject *module, PyObject *args) {
         return NULL;
     PyObject *result = NULL;
     V3 *cam = NULL;
-    double *xs = NULL, *ys = NULL;
+    double *xs = NULL, *ys = NULL, *pu = NULL, *pv = NULL;
     Py_ssize_t nv = vb.len / (Py_ssize_t)(3 * sizeof(double));
     Py_ssize_t nt = tb.len / (Py_ssize_t)(3 * sizeof(int));
     Py_ssize_t ng = gb.len / (Py_ssize_t)(6 * sizeof(double));
@@ -80,9 +80,11 @@ static PyObject *rasterize(PyObject *module, PyObject *args) {
     float *depth = (float *)db.buf;
     int *hit = (int *)ob.buf;
     cam = PyMem_Malloc(sizeof(V3) * (size_t)(nv > 0 ? nv : 1));
+    pu = PyMem_Malloc(sizeof(double) * (size_t)(nv > 0 ? nv : 1));
+    pv = PyMem_Malloc(sizeof(double) * (size_t)(nv > 0 ? nv : 1));
     xs = PyMem_Malloc(sizeof(double) * (size_t)w);
     ys = PyMem_Malloc(sizeof(double) * (size_t)h);
-    if (cam == NULL || xs == NULL || ys == NULL) {
+    if (cam == NULL || xs == NULL || ys == NULL || pu == NULL || pv == NULL) {
         PyErr_NoMemory();
         goto done;
     }
@@ -90,6 +92,10 @@ static PyObject *rasterize(PyObject *module, PyObject *args) {
         double dx = vin[3 * i] - t[0], dy = vin[3 * i + 1] - t[1], dz = vin[3 * i + 2] - t[2];
         cam[i] = (V3){r[0] * dx + r[3] * dy + r[6] * dz, r[1] * dx + r[4] * dy + r[7] * dz,
                       r[2] * dx + r[5] * dy + r[8] * dz};
+        if (cam[i].z >= NEAR) {
+            pu[i] = fx * cam[i].x / cam[i].z + cx;
+            pv[i] = fy * cam[i].y / cam[i].z + cy;
+        }
     }
     for (int c = 0; c < w; c++) xs[c] = (left + c + 0.5 - cx) / fx;
     for (int k = 0; k < h; k++) ys[k] = (top + k + 0.5 - cy) / fy;
@@ -137,17 +143,29 @@ static PyObject *rasterize(PyObject *module, PyObject *args) {
         if (a.x < x0 * a.z && b.x < x0 * b.z && c.x < x0 * c.z) continue;
         if (a.y > y1 * a.z && b.y > y1 * b.z && c.y > y1 * c.z) continue;
         if (a.y < y0 * a.z && b.y < y0 * b.z && c.y < y0 * c.z) continue;
-        V3 poly[3] = {a, b, c}, clipped[4];
-        int m = clip_near(poly, 3, clipped);
-        if (m < 3) continue;
         double umin = INFINITY, umax = -INFINITY, vmin = INFINITY, vmax = -INFINITY;
-        for (int j = 0; j < m; j++) {
-            double u = fx * clipped[j].x / clipped[j].z + cx;
-            double v = fy * clipped[j].y / clipped[j].z + cy;
-            umin = u < umin ? u : umin;
-            umax = u > umax ? u : umax;
-            vmin = v < vmin ? v : vmin;
-            vmax = v > vmax ? v : vmax;
+        if (a.z >= NEAR && b.z >= NEAR && c.z >= NEAR) {
+            /* In front of the camera: the corners' projections, computed once per vertex. */
+            const int idx[3] = {ia, ib, ic};
+            for (int j = 0; j < 3; j++) {
+                double u = pu[idx[j]], v = pv[idx[j]];
+                umin = u < umin ? u : umin;
+                umax = u > umax ? u : umax;
+                vmin = v < vmin ? v : vmin;
+                vmax = v > vmax ? v : vmax;
+            }
+        } else {
+            V3 poly[3] = {a, b, c}, clipped[4];
+            int m = clip_near(poly, 3, clipped);
+            if (m < 3) continue;
+            for (int j = 0; j < m; j++) {
+                double u = fx * clipped[j].x / clipped[j].z + cx;
+                double v = fy * clipped[j].y / clipped[j].z + cy;
+                umin = u < umin ? u : umin;
+                umax = u > umax ? u : umax;
+                vmin = v < vmin ? v : vmin;
+                vmax = v > vmax ? v : vmax;
+            }
         }
         if (!(umin <= umax) || !(vmin <= vmax)) continue; /* NaN: nothing to draw */
         /* Pixel centres col + 0.5 within [umin, umax], inside the window: clamped in double
@@ -194,6 +212,8 @@ static PyObject *rasterize(PyObject *module, PyObject *args) {
     Py_INCREF(result);
 done:
     PyMem_Free(cam);
+    PyMem_Free(pu);
+    PyMem_Free(pv);
     PyMem_Free(xs);
     PyMem_Free(ys);
     PyBuffer_Release(&vb);
