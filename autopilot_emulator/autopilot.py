@@ -13,7 +13,11 @@ The inner loop (attitude, rate, mixer) runs in one of two backends with bit-iden
 ``compiled`` (``inner_loop.c``, a CPython extension built on first use) or ``python`` (the
 reference classes in control.py and mixer.py). ``inner_loop="auto"`` takes the compiled one
 where a C compiler works and otherwise warns once and runs Python; the environment variable
-``COUNTERDRONE_INNER_LOOP`` (``compiled`` / ``python``) overrides ``auto``.
+``COUNTERDRONE_INNER_LOOP`` (``compiled`` / ``python``) overrides ``auto``. On the compiled
+backend the position controller runs in C too, and once ``enable_fast_tick`` binds an airframe,
+so does the whole position-loop tick of a vehicle flying OFFBOARD (``fast_begin``/``fast_end``
+around the loop's compiled ticks); any tick that would do more than that path covers runs here
+in Python, and both give the same flight to the bit (tests/test_inner_loop.py).
 """
 
 from __future__ import annotations
