@@ -532,13 +532,25 @@ static PyObject *esc_tuple(const InnerLoop *s) {
     return Py_BuildValue("(dddd)", s->esc[0], s->esc[1], s->esc[2], s->esc[3]);
 }
 
+/* The n floats of the one tuple argument of ``args`` into out. */
+static int tuple_doubles(PyObject *args, Py_ssize_t n, double *out, const char *what) {
+    PyObject *t;
+    if (!PyArg_ParseTuple(args, "O!", &PyTuple_Type, &t)) return -1;
+    if (PyTuple_GET_SIZE(t) != n) {
+        PyErr_Format(PyExc_TypeError, "%s takes a tuple of %zd floats, got %zd", what, n,
+                     PyTuple_GET_SIZE(t));
+        return -1;
+    }
+    for (Py_ssize_t i = 0; i < n; i++) {
+        out[i] = PyFloat_AsDouble(PyTuple_GET_ITEM(t, i));
+        if (out[i] == -1.0 && PyErr_Occurred()) return -1;
+    }
+    return 0;
+}
+
 static PyObject *loop_configure(LoopObject *self, PyObject *args) {
     double v[25];
-    if (!PyArg_ParseTuple(args, "(ddddddddddddddddddddddddd)", &v[0], &v[1], &v[2], &v[3],
-                          &v[4], &v[5], &v[6], &v[7], &v[8], &v[9], &v[10], &v[11], &v[12],
-                          &v[13], &v[14], &v[15], &v[16], &v[17], &v[18], &v[19], &v[20],
-                          &v[21], &v[22], &v[23], &v[24]))
-        return NULL;
+    if (tuple_doubles(args, 25, v, "configure") < 0) return NULL;
     InnerLoop *s = &self->s;
     for (int i = 0; i < 3; i++) {
         s->rate_kp[i] = v[i];
@@ -588,11 +600,7 @@ static PyObject *loop_set_mode(LoopObject *self, PyObject *args) {
 
 static PyObject *loop_configure_position(LoopObject *self, PyObject *args) {
     double v[23];
-    if (!PyArg_ParseTuple(args, "(ddddddddddddddddddddddd)", &v[0], &v[1], &v[2], &v[3],
-                          &v[4], &v[5], &v[6], &v[7], &v[8], &v[9], &v[10], &v[11], &v[12],
-                          &v[13], &v[14], &v[15], &v[16], &v[17], &v[18], &v[19], &v[20],
-                          &v[21], &v[22]))
-        return NULL;
+    if (tuple_doubles(args, 23, v, "configure_position") < 0) return NULL;
     PositionLoop *c = &self->pc;
     if (!(v[22] > 0.0)) {
         PyErr_SetString(PyExc_ValueError, "position-loop dt must be > 0");
