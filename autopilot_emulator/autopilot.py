@@ -23,8 +23,6 @@ in Python, and both give the same flight to the bit (tests/test_inner_loop.py).
 from __future__ import annotations
 
 import math
-import os
-import warnings
 from typing import Any, Protocol
 
 from autopilot_emulator import compiled
@@ -38,10 +36,10 @@ from autopilot_emulator.control import (
 from autopilot_emulator.messages import FRAME_BODY_NED, NavState, PositionTarget
 from autopilot_emulator.mixer import QuadXMixer
 from autopilot_emulator.params import Parameters
+from sim_bridge import native
 from sim_bridge.frames import FT_TO_M, GeoOrigin, Quat, Vec3, quat_from_euler, wrap_pi
 
 INNER_LOOPS = ("auto", "compiled", "python")
-_warned_fallback = False
 
 NAN = float("nan")
 ARMED_IDLE_ESC = 0.055
@@ -321,23 +319,7 @@ class Autopilot:
 
 def _choose_inner_loop(choice: str) -> str:
     """Resolve ``auto`` (and the environment override) to an available backend."""
-    global _warned_fallback
-    if choice not in INNER_LOOPS:
-        raise ValueError(f"inner_loop must be one of {INNER_LOOPS}, got {choice!r}")
-    if choice == "auto":
-        choice = os.environ.get("COUNTERDRONE_INNER_LOOP", "auto") or "auto"
-        if choice not in INNER_LOOPS:
-            raise ValueError(f"COUNTERDRONE_INNER_LOOP must be one of {INNER_LOOPS}, got "
-                             f"{choice!r}")
-    if choice == "python":
-        return "python"
-    if compiled.available():
-        return "compiled"
-    if choice == "compiled":
-        raise RuntimeError(f"compiled inner loop unavailable: {compiled.unavailable_reason()}")
-    if not _warned_fallback:
-        _warned_fallback = True
-        warnings.warn("compiled inner loop unavailable "
-                      f"({compiled.unavailable_reason()}); running the Python reference, "
-                      "several times slower", RuntimeWarning, stacklevel=3)
-    return "python"
+    return native.choose_backend(
+        choice, INNER_LOOPS, "inner_loop", "COUNTERDRONE_INNER_LOOP", compiled.available,
+        compiled.unavailable_reason, "compiled inner loop",
+        "running the Python reference, several times slower")

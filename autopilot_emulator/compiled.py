@@ -15,7 +15,6 @@ back to the Python reference.
 from __future__ import annotations
 
 import os
-import subprocess
 from types import ModuleType
 
 from autopilot_emulator.control import AttitudeController, PositionController, RateController
@@ -44,10 +43,7 @@ def load() -> ModuleType | None:
     global _module, _error
     if _module is not None or _error is not None:
         return _module
-    try:
-        _module = native.import_extension(_build(), MODULE_NAME)
-    except (OSError, ImportError, RuntimeError, subprocess.SubprocessError) as exc:
-        _error = str(exc)
+    _module, _error = native.try_load(_build, MODULE_NAME)
     return _module
 
 

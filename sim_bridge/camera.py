@@ -13,14 +13,12 @@ once in its body frame and only the rays that can reach a drone are cast against
 from __future__ import annotations
 
 import math
-import os
-import warnings
 from dataclasses import dataclass
 
 import numpy as np
 import open3d as o3d
 
-from sim_bridge import raster
+from sim_bridge import native, raster
 from sim_bridge.frames import Quat
 from sim_bridge.world import COLOURS, World, as_tensor, drone_mesh
 
@@ -32,7 +30,6 @@ _LEVELS = 64
 DRONE_BOUND_M = 0.4
 """Bounding-sphere radius of the drone mesh, m."""
 RENDERERS = ("auto", "raster", "open3d")
-_warned_fallback = False
 
 
 @dataclass(frozen=True)
@@ -350,23 +347,7 @@ class PinholeCamera:
 
 def _choose_renderer(choice: str) -> str:
     """Resolve ``auto`` (and the COUNTERDRONE_RENDERER override) to an available renderer."""
-    global _warned_fallback
-    if choice not in RENDERERS:
-        raise ValueError(f"renderer must be one of {RENDERERS}, got {choice!r}")
-    if choice == "auto":
-        choice = os.environ.get("COUNTERDRONE_RENDERER", "auto") or "auto"
-        if choice not in RENDERERS:
-            raise ValueError(f"COUNTERDRONE_RENDERER must be one of {RENDERERS}, got "
-                             f"{choice!r}")
-    if choice == "open3d":
-        return "open3d"
-    if raster.available():
-        return "raster"
-    if choice == "raster":
-        raise RuntimeError(f"compiled renderer unavailable: {raster.unavailable_reason()}")
-    if not _warned_fallback:
-        _warned_fallback = True
-        warnings.warn(f"compiled renderer unavailable ({raster.unavailable_reason()}); "
-                      "rendering by open3d ray casting, several times slower",
-                      RuntimeWarning, stacklevel=3)
-    return "open3d"
+    return native.choose_backend(
+        choice, RENDERERS, "renderer", "COUNTERDRONE_RENDERER", raster.available,
+        raster.unavailable_reason, "compiled renderer",
+        "rendering by open3d ray casting, several times slower")

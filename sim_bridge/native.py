@@ -17,6 +17,8 @@ import subprocess
 import sys
 import sysconfig
 import tempfile
+import warnings
+from collections.abc import Callable
 from types import ModuleType
 
 from sim_bridge.cache import cache_dir
@@ -68,3 +70,41 @@ def import_extension(path: str, module_name: str) -> ModuleType:
     module = importlib.util.module_from_spec(spec)
     loader.exec_module(module)
     return module
+
+
+def try_load(build: Callable[[], str], module_name: str) -> tuple[ModuleType | None, str | None]:
+    """(module, None) once ``build()``'s library imports, else (None, why)."""
+    try:
+        return import_extension(build(), module_name), None
+    except (OSError, ImportError, RuntimeError, subprocess.SubprocessError) as exc:
+        return None, str(exc)
+
+
+_warned: set[str] = set()
+"""Backends whose fallback has been warned about (once per process each)."""
+
+
+def choose_backend(choice: str, choices: tuple[str, str, str], argument: str, env_var: str,
+                   available: Callable[[], bool], reason: Callable[[], str | None],
+                   what: str, fallback_text: str) -> str:
+    """Resolve ``choices`` = ("auto", compiled, fallback): ``auto`` (or ``env_var``'s value in
+    its place) takes the compiled backend where it loads, else the fallback after one warning;
+    naming the compiled one where it cannot load is an error with the reason."""
+    auto, fast, slow = choices
+    if choice not in choices:
+        raise ValueError(f"{argument} must be one of {choices}, got {choice!r}")
+    if choice == auto:
+        choice = os.environ.get(env_var, auto) or auto
+        if choice not in choices:
+            raise ValueError(f"{env_var} must be one of {choices}, got {choice!r}")
+    if choice == slow:
+        return slow
+    if available():
+        return fast
+    if choice == fast:
+        raise RuntimeError(f"{what} unavailable: {reason()}")
+    if what not in _warned:
+        _warned.add(what)
+        warnings.warn(f"{what} unavailable ({reason()}); {fallback_text}", RuntimeWarning,
+                      stacklevel=4)
+    return slow

@@ -12,7 +12,6 @@ rounding, except where a pixel's ray grazes an edge shared by two surfaces
 from __future__ import annotations
 
 import os
-import subprocess
 from types import ModuleType
 
 import numpy as np
@@ -31,11 +30,8 @@ def load() -> ModuleType | None:
     global _module, _error
     if _module is not None or _error is not None:
         return _module
-    try:
-        _module = native.import_extension(native.build(SOURCE, "counterdrone-raster"),
-                                          MODULE_NAME)
-    except (OSError, ImportError, RuntimeError, subprocess.SubprocessError) as exc:
-        _error = str(exc)
+    _module, _error = native.try_load(lambda: native.build(SOURCE, "counterdrone-raster"),
+                                      MODULE_NAME)
     return _module
 
 

@@ -12,10 +12,10 @@ import warnings
 
 import pytest
 
-from autopilot_emulator import autopilot as autopilot_module
 from autopilot_emulator import compiled
 from autopilot_emulator.autopilot import Autopilot
 from autopilot_emulator.messages import NavState, PositionTarget
+from sim_bridge import native
 from tests.flight_helpers import LAND, Flight
 
 needs_compiler = pytest.mark.skipif(not compiled.available(),
@@ -143,7 +143,7 @@ def test_without_a_compiler_auto_falls_back_with_a_warning(
     monkeypatch.setenv("CC", "no-such-compiler-counterdrone")
     monkeypatch.setattr(compiled, "_module", None)
     monkeypatch.setattr(compiled, "_error", None)
-    monkeypatch.setattr(autopilot_module, "_warned_fallback", False)
+    monkeypatch.setattr(native, "_warned", set())
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         assert Autopilot().inner_loop == "python"

@@ -495,8 +495,7 @@ def test_renderer_choice_and_fallback(monkeypatch):
     open3d with one warning and ``raster`` refuses with the reason."""
     import warnings
 
-    from sim_bridge import camera as camera_module
-    from sim_bridge import raster
+    from sim_bridge import native, raster
 
     monkeypatch.setenv("COUNTERDRONE_RENDERER", "open3d")
     assert PinholeCamera().renderer == "open3d"
@@ -508,7 +507,7 @@ def test_renderer_choice_and_fallback(monkeypatch):
         PinholeCamera(renderer="gpu")
     monkeypatch.setattr(raster, "_module", None)
     monkeypatch.setattr(raster, "_error", "no C compiler (set CC or install cc/gcc)")
-    monkeypatch.setattr(camera_module, "_warned_fallback", False)
+    monkeypatch.setattr(native, "_warned", set())
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         assert PinholeCamera().renderer == "open3d"
