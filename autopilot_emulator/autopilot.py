@@ -185,15 +185,10 @@ class Autopilot:
             io.read_rates(), rsp, mixer.sat_pos, mixer.sat_neg, self.commander.landed)
         io.set_motor_commands(*mixer.mix(self.thrust, tq[0], tq[1], tq[2]))
 
-    def begin_frames(self, io: VehicleIO) -> None:
-        """The part of ``step`` before the inner loop (the outer step, when due), for a caller
-        that runs the inner loop of the coming frames itself (``LockstepSim.advance``) and then
-        calls ``end_frames``."""
-        if self._tick % self._div == 0:
-            self._outer(io)
-
     def begin_tick(self, io: VehicleIO) -> bool:
-        """The outer step now (a position-loop tick is due); True when it ran compiled."""
+        """The outer step now (a position-loop tick is due), for a caller that runs the inner
+        loop of the coming frames itself (``LockstepSim.advance``) and then calls
+        ``end_frames``; True when it ran compiled."""
         return self._outer(io)
 
     def end_frames(self, frames: int) -> None:

@@ -92,8 +92,7 @@ class EventMonitor:
               catch_radius_m: float, now: float, camera: PinholeCamera | None = None,
               expect_flight: bool = True) -> list[Event]:
         """All events of this instant, learner's first."""
-        key = (tuple(v.sysid for v in vehicles), learner.sysid,
-               None if target is None else target.sysid, catch_radius_m)
+        key = _quiet_key(vehicles, learner, target, catch_radius_m)
         if (now < self._quiet_until and key == self._quiet_key
                 and all(v.airframe.crashed is None for v in vehicles)):
             self.skipped += 1
@@ -167,8 +166,7 @@ class EventMonitor:
                     catch_radius_m: float) -> float:
         """The time before which ``check`` with these arguments answers [] without looking
         (-inf when it must look now)."""
-        key = (tuple(v.sysid for v in vehicles), learner.sysid,
-               None if target is None else target.sysid, catch_radius_m)
+        key = _quiet_key(vehicles, learner, target, catch_radius_m)
         if key != self._quiet_key or any(v.airframe.crashed is not None for v in vehicles):
             return -math.inf
         return self._quiet_until
@@ -198,3 +196,10 @@ class EventMonitor:
                 quiet = min(quiet, now + reach_time_s(gap, speed[a.sysid] + speed[b.sysid],
                                                       2.0 * MAX_ACCEL_M_S2))
         return quiet
+
+
+def _quiet_key(vehicles: list[Vehicle], learner: Vehicle, target: Vehicle | None,
+               catch_radius_m: float) -> tuple[object, ...]:
+    """What a no-event bound was computed for."""
+    return (tuple(v.sysid for v in vehicles), learner.sysid,
+            None if target is None else target.sysid, catch_radius_m)

@@ -346,6 +346,22 @@ def test_bench_reports_every_figure_on_one_core():
     assert e["renderer"] in ("raster", "open3d")
 
 
+def _fly_tick_by_tick(patch):
+    """Make envs built after this fly the reference way: every position-loop tick in Python,
+    every poll and event check taken (``patch``: a monkeypatch or its context)."""
+    from sim_bridge.envs.core import MavlinkPilotEnv
+    from sim_bridge.lockstep import LockstepSim
+
+    orig = LockstepSim.__init__
+
+    def python_ticks(self, *a, **k):
+        orig(self, *a, **k)
+        self.fast_ticks = False
+
+    patch.setattr(LockstepSim, "__init__", python_ticks)
+    patch.setattr(MavlinkPilotEnv, "_quiet_stretch", lambda self, i, j, *rest: j)
+
+
 def test_compiled_ticks_and_quiet_stretches_change_nothing(monkeypatch):
     """An env flown with the compiled OFFBOARD ticks and multi-tick stretches (polls and event
     checks that would do nothing skipped) against the same env flown tick by tick in Python:
@@ -354,20 +370,10 @@ def test_compiled_ticks_and_quiet_stretches_change_nothing(monkeypatch):
     import io
 
     from autopilot_emulator.tlog import TlogWriter
-    from sim_bridge.envs.core import MavlinkPilotEnv
-    from sim_bridge.lockstep import LockstepSim
 
     def episode(reference: bool):
         if reference:
-            orig = LockstepSim.__init__
-
-            def python_ticks(self, *a, **k):
-                orig(self, *a, **k)
-                self.fast_ticks = False
-
-            monkeypatch.setattr(LockstepSim, "__init__", python_ticks)
-            monkeypatch.setattr(MavlinkPilotEnv, "_quiet_stretch",
-                                lambda self, i, j, *rest: j)
+            _fly_tick_by_tick(monkeypatch)
         env = _make("thesis/ch7-3d-moving").unwrapped
         env.config = dataclasses.replace(env.config, max_steps=25)
         rng = np.random.default_rng(3)
@@ -436,8 +442,6 @@ def test_env_stretches_exact_when_misaligned_and_on_the_python_backend(
 
     from autopilot_emulator.messages import PositionTarget
     from autopilot_emulator.tlog import TlogWriter
-    from sim_bridge.envs.core import MavlinkPilotEnv
-    from sim_bridge.lockstep import LockstepSim
 
     if backend == "python":
         monkeypatch.setenv("COUNTERDRONE_INNER_LOOP", "python")
@@ -445,14 +449,7 @@ def test_env_stretches_exact_when_misaligned_and_on_the_python_backend(
     def flight(reference: bool):
         with monkeypatch.context() as m:
             if reference:
-                orig = LockstepSim.__init__
-
-                def python_ticks(self, *a, **k):
-                    orig(self, *a, **k)
-                    self.fast_ticks = False
-
-                m.setattr(LockstepSim, "__init__", python_ticks)
-                m.setattr(MavlinkPilotEnv, "_quiet_stretch", lambda self, i, j, *rest: j)
+                _fly_tick_by_tick(m)
             env = _make("thesis/ch7-3d-moving").unwrapped
             env.reset(seed=4)
             log = io.BytesIO()
