@@ -149,14 +149,8 @@ class LockstepSim:
                 k = module.advance_fast(loops, n, self.steps, self.steps, self.dt,
                                         vehicles[0].autopilot._div)
                 for v in vehicles:
-                    ap = v.autopilot
-                    af = v.airframe
-                    ap.fast_end()
-                    ap.end_frames(k)
-                    af.motor_commands = ap._c.esc  # type: ignore[union-attr]
-                    af.steps += k
-                    af.time_s = af.steps * af.dt
-                self.steps += k
+                    v.autopilot.fast_end()
+                self._close_stretch(k)
                 n -= k
                 done += k
                 if n == 0:
@@ -175,22 +169,27 @@ class LockstepSim:
             if python_tick and stop_after_python_tick:
                 k = 1
             c_advance(loops, k, self.steps)
-            for v in vehicles:
-                ap = v.autopilot
-                af = v.airframe
-                ap.end_frames(k)
-                fixed = ap.fixed_esc
-                af.motor_commands = (ap._c.esc if fixed is None  # type: ignore[union-attr]
-                                     else (fixed, fixed, fixed, fixed))
-                if af.crashed is None:
-                    af.steps += k
-                    af.time_s = af.steps * af.dt
-            self.steps += k
+            self._close_stretch(k)
             n -= k
             done += k
             if python_tick and stop_after_python_tick:
                 break
         return done
+
+    def _close_stretch(self, k: int) -> None:
+        """The bookkeeping after ``k`` frames run in C: tick counters, the ESC commands each
+        airframe last got, the airframes' (not frozen) and the simulation's step counts."""
+        for v in self.vehicles:
+            ap = v.autopilot
+            af = v.airframe
+            ap.end_frames(k)
+            fixed = ap.fixed_esc
+            af.motor_commands = (ap._c.esc if fixed is None  # type: ignore[union-attr]
+                                 else (fixed, fixed, fixed, fixed))
+            if af.crashed is None:
+                af.steps += k
+                af.time_s = af.steps * af.dt
+        self.steps += k
 
     def run(self, seconds: float, every_step: Callable[[], None] | None = None) -> None:
         """Advance by ``seconds`` of simulated time (rounded to whole physics steps)."""
