@@ -315,6 +315,80 @@ def _cmd_evaluate(argv: list[str]) -> int:
     return main_evaluate(argv, make_env)
 
 
+def build_detector_parser() -> argparse.ArgumentParser:
+    """``counterdrone detector (dataset|train|evaluate)``: options generated from
+    DatasetConfig and DetectorTrainConfig."""
+    from agents.train import add_config_arguments
+    from detection.dataset import DatasetConfig
+    from detection.train import DetectorTrainConfig
+
+    parser = argparse.ArgumentParser(
+        prog="counterdrone detector",
+        description="The drone detector of thesis Appendix A: synthetic auto-labelled "
+                    "images, training, evaluation.")
+    sub = parser.add_subparsers(dest="action", required=True)
+    p = sub.add_parser("dataset", help="render an auto-labelled dataset folder")
+    p.add_argument("out", type=Path, help="new dataset folder")
+    add_config_arguments(p, DatasetConfig)
+    p.add_argument("--json", action="store_true", help="print one JSON object as last line")
+    p = sub.add_parser("train", help="train on a dataset folder, keep the best mAP@0.5")
+    p.add_argument("train_dir", type=Path, help="training dataset folder")
+    p.add_argument("val_dir", type=Path, help="validation dataset folder")
+    p.add_argument("--out", type=Path, required=True, help="run folder (detector.pt, ...)")
+    add_config_arguments(p, DetectorTrainConfig)
+    p.add_argument("--json", action="store_true", help="print one JSON object as last line")
+    p = sub.add_parser("evaluate", help="Table A-3 metrics and mAP@0.5 on a dataset folder")
+    p.add_argument("detector", help="detector checkpoint, or 'pretrained' (the shipped one)")
+    p.add_argument("data", type=Path, help="dataset folder")
+    p.add_argument("--score-threshold", type=float, default=None,
+                   help="score a detection needs (default: the checkpoint's)")
+    p.add_argument("--json", action="store_true", help="print one JSON object as last line")
+    return parser
+
+
+def _cmd_detector(argv: list[str]) -> int:
+    from agents.train import with_overrides
+
+    args = build_detector_parser().parse_args(argv)
+    given = {k: tuple(v) if isinstance(v, list) else v for k, v in vars(args).items()
+             if k not in ("action", "out", "train_dir", "val_dir", "json", "detector", "data",
+                          "score_threshold")}
+    try:
+        if args.action == "dataset":
+            from detection.dataset import DatasetConfig, write_dataset
+
+            summary = write_dataset(args.out, with_overrides(DatasetConfig(), given))
+            result: dict[str, Any] = {"out": str(args.out), **summary["counts"]}
+            if not args.json:
+                print(f"{args.out}: {result['images']} images, {result['with_drone']} with a "
+                      f"drone, {result['boxes']} boxes")
+        elif args.action == "train":
+            from detection.train import DetectorTrainConfig, train_detector
+
+            cfg = with_overrides(DetectorTrainConfig(), given)
+            result = train_detector(args.train_dir, args.val_dir, args.out, cfg,
+                                    log=(lambda m: print(m, file=sys.stderr)) if args.json
+                                    else print)
+        else:
+            from detection.dataset import load_dataset
+            from detection.model import load_detector
+            from detection.train import evaluate_detector
+
+            det = load_detector(None if args.detector == "pretrained" else args.detector)
+            if args.score_threshold is not None:
+                det.score_threshold = args.score_threshold
+            result = evaluate_detector(det, load_dataset(args.data))
+            if not args.json:
+                print(", ".join(f"{k} {result[k]:.3f}" if isinstance(result[k], float)
+                                else f"{k} {result[k]}" for k in
+                                ("images", "TP", "TN", "FP", "FN", "accuracy", "precision",
+                                 "recall", "f1", "map50")))
+    except (FileNotFoundError, FileExistsError, ValueError) as exc:
+        raise SystemExit(f"counterdrone detector {args.action}: {exc}") from None
+    emit_json(result, print_it=args.json)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="counterdrone",
@@ -394,6 +468,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_parser("train", help="train a DQN-family agent: train SCENARIO --out runs/NAME "
                    "[--steps N] [--from RUN] [--demos N] [--demo-tlog PATH ...] (see train "
                    "--help)", add_help=False)
+    sub.add_parser("detector", help="drone detector: detector (dataset|train|evaluate) ...")
     sub.add_parser("evaluate", help="greedy evaluation: evaluate (RUN|CHECKPOINT|pretrained:"
                    "NAME) --episodes N [--scenario S] --json", add_help=False)
 
@@ -433,6 +508,8 @@ def main(argv: list[str] | None = None) -> int:
         return _cmd_train(argv[1:])
     if argv and argv[0] == "evaluate":
         return _cmd_evaluate(argv[1:])
+    if argv and argv[0] == "detector":
+        return _cmd_detector(argv[1:])
     parser = build_parser()
     args = parser.parse_args(argv)
     return int(args.func(args))
