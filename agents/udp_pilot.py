@@ -173,7 +173,12 @@ def counter3d_decider(client: UdpAgentClient, policy: Callable[[dict[str, np.nda
                       cfg: EnvConfig, geofence: Geofence, camera: PinholeCamera
                       ) -> Callable[[], PositionTarget]:
     """A decide() that builds the Counter3D observation from the latest world frame and
-    telemetry and maps the policy's action through the env's action table."""
+    telemetry and maps the policy's action through the env's action table. The detection
+    box is the target's projection: the world channel carries depth, not the RGB frame a
+    detector needs, so ``detection_source = "detector"`` is refused here."""
+    if cfg.detection and cfg.detection_source == "detector":
+        raise ValueError("detection_source 'detector' needs the RGB frame, which the world "
+                         "channel does not carry: the detector runs in the environments only")
 
     def decide() -> PositionTarget:
         st = client.state

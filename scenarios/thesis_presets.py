@@ -126,19 +126,28 @@ def presets() -> list[dict[str, Any]]:
                  "steps": steps, "annealing_steps": anneal, "warmup_steps": 180}
         if tl:
             train["transfer_from"] = "thesis/ch6-model1"
-        ps.append({
-            "source": "thesis Chapter VI, Table VI-3", "name": f"thesis/ch6-model{m}",
-            "description": f"Chapter VI Model-{m}: {w}x{h} depth"
-                           f"{', detection box' if det else ''}"
-                           f"{', dueling' if dueling else ''}"
-                           f"{', transfer' if tl else ''}"
-                           f"{', teleport start' if start == 'teleport' else ''}"
-                           f"{', random heading' if start == 'heading' else ''}.",
-            "seed": 60 + m, "neighbourhood": SUBURB_NEAR,
-            "learner": {"start": [0.0, 0.0, 4.0]}, "env": env, "train": train,
-            "drones": [{"role": "target", "start": [11.0, 0.0, 5.0], "behaviour": "hover"}],
-        })
+        # Models with detection come twice: the box of the target's ground-truth projection
+        # (an ideal detector), and ("-detector") the trained detector on the RGB frame, as
+        # the thesis had it.
+        for source in (("ground_truth", "detector") if det else ("ground_truth",)):
+            suffix = "-detector" if source == "detector" else ""
+            env_m = dict(env, detection_source="detector") if suffix else env
+            ps.append({
+                "source": "thesis Chapter VI, Table VI-3", "name": f"thesis/ch6-model{m}{suffix}",
+                "description": f"Chapter VI Model-{m}: {w}x{h} depth"
+                               f"{', ground-truth detection box' if det and not suffix else ''}"
+                               f"{', detection box from the trained detector' if suffix else ''}"
+                               f"{', dueling' if dueling else ''}"
+                               f"{', transfer' if tl else ''}"
+                               f"{', teleport start' if start == 'teleport' else ''}"
+                               f"{', random heading' if start == 'heading' else ''}.",
+                "seed": 60 + m, "neighbourhood": SUBURB_NEAR,
+                "learner": {"start": [0.0, 0.0, 4.0]}, "env": env_m, "train": train,
+                "drones": [{"role": "target", "start": [11.0, 0.0, 5.0], "behaviour": "hover"}],
+            })
     # Chapter VII: DRL-2D and DRL-3D against stationary and moving targets (Table VII-3/4).
+    # Their seeds count the presets before them as they were before the "-detector" twins.
+    twins = sum(p["name"].endswith("-detector") for p in ps)
     for motion in ("stationary", "moving"):
         tgt: dict[str, Any] = {"role": "target", "start": [11.0, 0.0, 4.0], "behaviour": "hover"}
         if motion == "moving":
@@ -147,7 +156,7 @@ def presets() -> list[dict[str, Any]]:
             "source": "thesis Chapter VII, Table VII-3", "name": f"thesis/ch7-2d-{motion}",
             "description": f"Chapter VII DRL-2D, {motion} target: Chapter V agent with dart "
                            "circles on the detected box, +1 detection reward.",
-            "seed": 70 + len(ps), "neighbourhood": SUBURB_NEAR,
+            "seed": 70 + len(ps) - twins, "neighbourhood": SUBURB_NEAR,
             "learner": {"start": [0.0, 0.0, 4.0]},
             "env": {"kind": "counter2d", "forward_speed_m_s": 4.0, "yaw_left_deg": 30.0,
                     "yaw_right_deg": 25.0, "grid_threshold_m": 4.0, "detection": True,
@@ -173,7 +182,7 @@ def presets() -> list[dict[str, Any]]:
             "description": f"Chapter VII DRL-3D (Chapter VI Model-1), {variant}"
                            + (" target." if variant != "obstacle" else
                               ": a drone identical to the target between agent and target."),
-            "seed": 80 + len(ps), "neighbourhood": SUBURB_NEAR,
+            "seed": 80 + len(ps) - twins, "neighbourhood": SUBURB_NEAR,
             "learner": {"start": [0.0, 0.0, 4.0]}, "env": env3,
             "train": {"algorithm": "ddqn", "replay": "prioritized", "dueling": True,
                       "steps": 48540, "annealing_steps": 15000},

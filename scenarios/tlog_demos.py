@@ -147,9 +147,15 @@ def _observe(ss: ScenarioSim, cfg: EnvConfig) -> tuple[dict[str, np.ndarray], fl
     roll, pitch, yaw = af.read_euler()
     assert ss.target is not None
     target = ss.target.airframe.read_position_velocity()[:3]
-    frame = ss.render(rgb=False)
+    use_detector = cfg.detection and cfg.detection_source == "detector"
+    frame = ss.render(rgb=use_detector)
     box = None
-    if cfg.detection:
+    if use_detector:
+        from detection.model import shared_detector
+
+        assert frame.rgb is not None
+        box = shared_detector(cfg.detector or None).best_box(frame.rgb)
+    elif cfg.detection:
         box = projected_box(ss.camera, target, pos, quat_from_euler(roll, pitch, yaw))
     near = depth_to_nearness(frame.depth_m, cfg.depth_range_m)
     obs = counter3d_observation(cfg, near, box, ss.world.geofence.distances(*pos), pos, target)

@@ -23,6 +23,7 @@ REQUIRED = (["thesis/ch4-nav-0drones", "thesis/ch4-nav-1drones", "thesis/ch4-nav
              "thesis/ch5-baseline"] + [f"thesis/ch5-case{c}" for c in
                                        ("1.1", "1.2", "1.3", "1.4", "2.1", "2.2")]
             + [f"thesis/ch6-model{m}" for m in range(1, 10)]
+            + [f"thesis/ch6-model{m}-detector" for m in range(2, 10)]
             + ["thesis/ch7-2d-stationary", "thesis/ch7-2d-moving", "thesis/ch7-3d-stationary",
                "thesis/ch7-3d-moving", "thesis/ch7-3d-obstacle"])
 

@@ -37,6 +37,9 @@ TELEMETRY = ("LOCAL_POSITION_NED", "ATTITUDE")
 """Streams the env asks the autopilot for after each agent period (REQUEST_MESSAGE)."""
 
 
+DETECTION_SOURCES = ("ground_truth", "detector")
+
+
 @dataclass(frozen=True)
 class EnvConfig:
     """Settings of a thesis environment; defaults are Chapter VI Model-1's."""
@@ -52,7 +55,14 @@ class EnvConfig:
     image_height: int = 144
     """Observation image height, px."""
     detection: bool = False
-    """Paint the target's box white on the depth image (from its ground-truth projection)."""
+    """Paint the target's box white on the depth image (thesis Chapter VI Models 2-9)."""
+    detection_source: str = "ground_truth"
+    """Where the box comes from: ``ground_truth`` (the target's projected box, when some of
+    it is visible) or ``detector`` (the trained drone detector on the camera's RGB frame, as
+    the thesis' models had it; any drone it sees, best score first)."""
+    detector: str = ""
+    """Detector checkpoint for ``detection_source = "detector"``; empty: the shipped one
+    (``detection/pretrained/drone-detector.pt``)."""
     dart_circles: bool = False
     """Draw dart-board rings in the painted box (Chapter VII DRL-2D)."""
     detection_reward: float = 0.0
@@ -103,6 +113,9 @@ class EnvConfig:
     def __post_init__(self) -> None:
         if self.kind not in ("counter3d", "counter2d", "navigation"):
             raise ValueError(f"unknown env kind {self.kind!r}")
+        if self.detection_source not in DETECTION_SOURCES:
+            raise ValueError(f"detection_source {self.detection_source!r} not one of "
+                             f"{DETECTION_SOURCES}")
         if self.max_steps < 1 or self.agent_period_s <= 0:
             raise ValueError("max_steps and agent_period_s must be positive")
         if self.image_width < 36 or self.image_height < 36:

@@ -6,8 +6,10 @@ action flown by the learner's autopilot from a MAVLink setpoint (never a telepor
 geofence violation is ``terminated``, the time limit is ``truncated``. Autoreset: gymnasium's
 default NextStep mode for vector envs. ``info`` carries ``outcome`` (caught, goal, crash,
 geofence, timeout or None), ``crash_category``, ``sim_time``, ``position`` (learner, NED),
-``target_position``, ``distance_m``, ``step``, ``step_period_s``, ``detected`` and
-``detection_source`` ("ground_truth_projection": the detector is not in the loop yet).
+``target_position``, ``distance_m``, ``step``, ``step_period_s``, ``detected`` (a box was
+found this step) and ``detection_source``: ``ground_truth_projection`` (the target's projected
+box when some of it is visible) or ``detector`` (the trained drone detector on the RGB frame,
+``detection_source = "detector"``).
 """
 
 from __future__ import annotations
@@ -37,7 +39,6 @@ from sim_bridge.scenario import Scenario
 
 SCALAR_LIMIT = 1000.0
 """Bound of the scalar observations (m, m/s, rad); values are clipped into it."""
-DETECTION_SOURCE = "ground_truth_projection"
 
 
 def _scenario(scenario: str | Scenario) -> Scenario:
@@ -68,6 +69,12 @@ class _ThesisEnv(MavlinkPilotEnv):
         })
         self._dist = 0.0
         self._detected = False
+        self._detector: Any = None
+        if cfg.detection_source == "detector":
+            # The detector is a torch network: loaded only when asked for.
+            from detection.model import shared_detector
+
+            self._detector = shared_detector(cfg.detector or None)
 
     def image_shape(self) -> tuple[int, int]:
         raise NotImplementedError
@@ -138,7 +145,8 @@ class _ThesisEnv(MavlinkPilotEnv):
             "target_position": self.target_position(),
             "distance_m": self._goal_distance(),
             "detected": self._detected,
-            "detection_source": DETECTION_SOURCE,
+            "detection_source": ("detector" if self._detector is not None
+                                 else "ground_truth_projection"),
         }
 
     def _depth(self, crop: tuple[int, int] | None = None) -> np.ndarray:
@@ -154,15 +162,28 @@ class _ThesisEnv(MavlinkPilotEnv):
                 raise ValueError(f"crop {height}x{width} larger than image "
                                  f"{cam.height}x{cam.width}")
             window = ((cam.height - height) // 2, (cam.width - width) // 2, height, width)
+        if self._detector is not None:
+            # The detector needs the whole RGB frame; the crop is then cut from it (the same
+            # pixels as rendering the crop alone).
+            self._frame = frame = ss.render(rgb=True)
+            self._frame_window = None
+            near = obs.depth_to_nearness(frame.depth_m, self.config.depth_range_m)
+            return near if crop is None else obs.center_crop(near, *crop)
         self._frame = frame = ss.render(rgb=False, window=window)
         self._frame_window = window
         return obs.depth_to_nearness(frame.depth_m, self.config.depth_range_m)
 
     def _detect_box(self) -> tuple[int, int, int, int] | None:
-        """The target's box in the camera image from its ground-truth projection, when some
-        of the target is visible in the frame just rendered (not hidden behind a house)."""
+        """The target's box in the camera image: the detector's best box in the RGB frame
+        just rendered, or (ground truth) the target's projected box when some of the target
+        is visible in that frame (not hidden behind a house)."""
         ss = self.ss
         assert ss is not None
+        if self._detector is not None:
+            assert self._frame is not None and self._frame.rgb is not None
+            box = self._detector.best_box(self._frame.rgb)
+            self._detected = box is not None
+            return box  # type: ignore[no-any-return]
         box = obs.projected_box(ss.camera, self.target_position(), self.learner_truth(),
                                 self.learner_quat())
         if box is not None and ss.target is not None and self._frame is not None:
