@@ -24,10 +24,11 @@ from __future__ import annotations
 import json
 import os
 from dataclasses import asdict, dataclass, fields
-from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
+
+from sim_bridge.files import atomic_open
 
 WeightNorm = Literal["buffer", "batch"]
 
@@ -394,14 +395,8 @@ class ReplayBuffer:
         arrays = {f"data_{k}": v[:n] for k, v in self.data.arrays().items()}
         arrays.update(self._extra_state())
         arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
-        target = Path(path)
-        target.parent.mkdir(parents=True, exist_ok=True)
-        tmp = target.with_name(target.name + ".tmp")
-        with open(tmp, "wb") as fh:
+        with atomic_open(path) as fh:
             np.savez(fh, **arrays)  # type: ignore[arg-type]
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, target)
 
     def _extra_meta(self) -> dict[str, Any]:
         """Subclass scalars to save."""

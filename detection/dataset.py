@@ -18,7 +18,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import os
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -29,6 +28,7 @@ import numpy as np
 
 from detection.labels import Box, from_yolo, to_yolo, visible_boxes
 from sim_bridge.camera import PinholeCamera
+from sim_bridge.files import atomic_write_bytes
 from sim_bridge.frames import Quat, quat_from_euler
 from sim_bridge.world import World
 
@@ -177,12 +177,6 @@ def generate(cfg: DatasetConfig) -> Iterator[Sample]:
         yield _draw(world, key, camera, rng, cfg)
 
 
-def _write_atomic(path: Path, data: bytes) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
-
-
 def write_dataset(out: str | Path, cfg: DatasetConfig) -> dict[str, Any]:
     """Render and write a dataset folder; returns its summary (also ``dataset.json``).
     Refuses a folder that already holds a dataset."""
@@ -198,11 +192,11 @@ def write_dataset(out: str | Path, cfg: DatasetConfig) -> dict[str, Any]:
         ok, png = cv2.imencode(".png", cv2.cvtColor(s.rgb, cv2.COLOR_RGB2BGR))
         if not ok:
             raise RuntimeError(f"PNG encoding of image {i} failed")
-        _write_atomic(root / "images" / f"{stem}.png", png.tobytes())
+        atomic_write_bytes(root / "images" / f"{stem}.png", png.tobytes())
         h, w = s.rgb.shape[:2]
         lines = "".join("0 {:.6f} {:.6f} {:.6f} {:.6f}\n".format(*to_yolo(b, w, h))
                         for b in s.boxes)
-        _write_atomic(root / "labels" / f"{stem}.txt", lines.encode())
+        atomic_write_bytes(root / "labels" / f"{stem}.txt", lines.encode())
         counts["images"] += 1
         counts["with_drone"] += bool(s.boxes)
         counts["boxes"] += len(s.boxes)
@@ -210,7 +204,7 @@ def write_dataset(out: str | Path, cfg: DatasetConfig) -> dict[str, Any]:
                           box_ranges_m=s.ranges_m))
     summary = {"format": FORMAT_VERSION, "config": dataclasses.asdict(cfg), "counts": counts,
                "items": items}
-    _write_atomic(root / "dataset.json", json.dumps(summary, indent=1).encode())
+    atomic_write_bytes(root / "dataset.json", json.dumps(summary, indent=1).encode())
     return summary
 
 

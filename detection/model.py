@@ -22,6 +22,7 @@ from torch.nn import functional as F
 
 from detection.labels import Box
 from detection.metrics import Detection, iou
+from sim_bridge.files import atomic_open
 
 STRIDE = 8
 """Pixels per grid cell."""
@@ -199,13 +200,10 @@ class DroneDetector:
 
     def save(self, path: str | Path) -> None:
         """Checkpoint with the weights and ``info`` (written atomically)."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.name + ".tmp")
-        torch.save({"format": CHECKPOINT_FORMAT, "width": self.net.width,
-                    "score_threshold": self.score_threshold, "info": self.info,
-                    "state_dict": self.net.state_dict()}, tmp)
-        tmp.replace(path)
+        with atomic_open(path) as fh:
+            torch.save({"format": CHECKPOINT_FORMAT, "width": self.net.width,
+                        "score_threshold": self.score_threshold, "info": self.info,
+                        "state_dict": self.net.state_dict()}, fh)
 
 
 def load_detector(path: str | Path | None = None) -> DroneDetector:

@@ -29,6 +29,7 @@ from detection.model import (
     encode_targets,
     to_input,
 )
+from sim_bridge.files import atomic_open, atomic_write_text
 
 RANGE_BINS_M = (0.0, 5.0, 10.0, 15.0, 20.0, 1000.0)
 """Range bins of the evaluation's recall breakdown, m."""
@@ -115,12 +116,6 @@ def evaluate_detector(detector: DroneDetector, data: LoadedDataset, batch_size: 
     return res
 
 
-def _atomic_text(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    tmp.replace(path)
-
-
 def train_detector(train_dir: str | Path, val_dir: str | Path, out: str | Path,
                    cfg: DetectorTrainConfig, log: Any = print) -> dict[str, Any]:
     """Train on one dataset folder, keep the best of the validation folder's mAP@0.5.
@@ -183,15 +178,14 @@ def train_detector(train_dir: str | Path, val_dir: str | Path, out: str | Path,
             best = info
             DroneDetector(net, threshold, info).save(out / "detector.pt")
         DroneDetector(net, threshold, info).save(out / "last.pt")
-        with open(out / "history.csv.tmp", "w", newline="") as f:
+        with atomic_open(out / "history.csv", "w", newline="") as f:
             wr = csv.DictWriter(f, fieldnames=list(row))
             wr.writeheader()
             wr.writerows(history)
-        (out / "history.csv.tmp").replace(out / "history.csv")
     assert best is not None
     summary = {"best_epoch": best["epoch"], "best_validation": best["validation_metrics"],
                "epochs": cfg.epochs, "train_images": len(train.images),
                "validation_images": len(val.images),
                "wall_time_s": time.perf_counter() - t_start, "config": dataclasses.asdict(cfg)}
-    _atomic_text(out / "summary.json", json.dumps(summary, indent=1))
+    atomic_write_text(out / "summary.json", json.dumps(summary, indent=1))
     return summary

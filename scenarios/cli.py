@@ -29,10 +29,9 @@ def emit_json(obj: dict[str, Any], print_it: bool = True, path: Path | None = No
     """Print obj as one JSON line; also write it to path when given (atomically)."""
     text = json.dumps(_jsonable(obj), allow_nan=False)
     if path is not None:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(path.suffix + ".tmp")
-        tmp.write_text(text + "\n")
-        tmp.replace(path)
+        from sim_bridge.files import atomic_write_text
+
+        atomic_write_text(path, text + "\n")
     if print_it:
         print(text)
 
