@@ -151,6 +151,23 @@ def with_overrides(config: Any, overrides: Mapping[str, Any]) -> Any:
     return dataclasses.replace(config, **flat)
 
 
+def config_overrides(args: Mapping[str, Any], cls: type[Any]) -> dict[str, Any]:
+    """The parsed options (``vars(namespace)``) that are (dotted) fields of the config class
+    ``add_config_arguments`` generated them from; lists become tuples."""
+    names: set[str] = set()
+
+    def collect(c: type[Any], prefix: str) -> None:
+        hints = typing.get_type_hints(c)
+        for f in dataclasses.fields(c):
+            if dataclasses.is_dataclass(hints[f.name]):
+                collect(hints[f.name], f"{prefix}{f.name}.")
+            else:
+                names.add(f"{prefix}{f.name}")
+
+    collect(cls, "")
+    return {k: tuple(v) if isinstance(v, list) else v for k, v in args.items() if k in names}
+
+
 def _parse_optional(kind: Callable[[str], Any]) -> Callable[[str], Any]:
     def parse(text: str) -> Any:
         return None if text.lower() in ("none", "null") else kind(text)

@@ -9,8 +9,12 @@ A dataset folder holds:
 - ``images/NNNNNN.png``: the RGB frames (the scenario camera's size, 256 x 144 by default);
 - ``labels/NNNNNN.txt``: one line ``0 cx cy w h`` per visible drone, normalised (the
   YOLO/darknet format, so darknet or ultralytics can train on the same folder);
-- ``dataset.json``: the generating config, the counts and, per image, the pose and the drone
-  ranges, so that any sample can be rendered again.
+- ``dataset.json``: the generating config, the counts and, per image, the pose, the drones'
+  poses and each box's drone range from the camera's body centre (m), so that any sample can
+  be rendered again (with the same renderer, ``COUNTERDRONE_RENDERER``).
+
+A drone with fewer than ``labels.MIN_LABEL_PIXELS`` visible pixels gets no label (a speck the
+detector is not asked to find); two drones of one image may overlap in view.
 """
 
 from __future__ import annotations
@@ -68,6 +72,13 @@ class DatasetConfig:
         for name in ("negative_fraction", "second_drone_fraction"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"{name} {getattr(self, name)} outside [0, 1]")
+        if len(self.range_m) != 2 or len(self.altitude_m) != 2:
+            raise ValueError("range_m and altitude_m are (low, high) pairs")
+        if not 0.0 <= self.tilt_deg <= 45.0:
+            raise ValueError(f"tilt_deg {self.tilt_deg} outside [0, 45]")
+        if self.worlds_per_scenario >= 100 or len(self.scenarios) > 10:
+            raise ValueError("at most 10 scenarios and 99 worlds each (world seeds are "
+                             "seed * 1000 + scenario * 100 + world)")
         lo, hi = self.range_m
         if not 0.5 <= lo < hi:
             raise ValueError(f"range_m {self.range_m}: need 0.5 <= low < high")
@@ -157,11 +168,16 @@ def _draw(world: World, world_key: str, camera: PinholeCamera, rng: np.random.Ge
     return Sample(frame.rgb, [b for b, _ in seen], [r for _, r in seen], meta)
 
 
-def _worlds(cfg: DatasetConfig) -> Iterator[tuple[str, World, PinholeCamera]]:
-    from scenarios.presets import resolve
+def resolve_scenario(name: str) -> Any:
+    """The preset (or .toml file) of a dataset's background world."""
+    from scenarios.presets import resolve  # presets are data shipped with the package
 
+    return resolve(name)
+
+
+def _worlds(cfg: DatasetConfig) -> Iterator[tuple[str, World, PinholeCamera]]:
     for s_idx, name in enumerate(cfg.scenarios):
-        sc = resolve(name)
+        sc = resolve_scenario(name)
         camera = PinholeCamera(sc.camera)
         for k in range(cfg.worlds_per_scenario):
             seed = cfg.seed * 1000 + s_idx * 100 + k
@@ -183,6 +199,14 @@ def write_dataset(out: str | Path, cfg: DatasetConfig) -> dict[str, Any]:
     root = Path(out)
     if (root / "dataset.json").exists():
         raise FileExistsError(f"{root} already holds a dataset (dataset.json)")
+    for sub in ("images", "labels"):
+        if (root / sub).is_dir() and any((root / sub).iterdir()):
+            raise FileExistsError(f"{root / sub} is not empty (an interrupted earlier run?): "
+                                  "a darknet-style reader would mix its files in")
+    cameras = {resolve_scenario(name).camera for name in cfg.scenarios}  # fail before writing
+    if len(cameras) != 1:
+        raise ValueError(f"the scenarios {cfg.scenarios} have different cameras: one image "
+                         "size per dataset")
     (root / "images").mkdir(parents=True, exist_ok=True)
     (root / "labels").mkdir(parents=True, exist_ok=True)
     items = []
@@ -228,8 +252,9 @@ def load_dataset(root: str | Path) -> LoadedDataset:
     if not index.is_file():
         raise FileNotFoundError(f"{root} is not a dataset folder (no dataset.json)")
     meta = json.loads(index.read_text())
-    if meta.get("format") != FORMAT_VERSION:
-        raise ValueError(f"{index}: format {meta.get('format')!r}, expected {FORMAT_VERSION}")
+    if meta.get("format") != FORMAT_VERSION or not isinstance(meta.get("items"), list):
+        raise ValueError(f"{index}: not a format-{FORMAT_VERSION} dataset index (format "
+                         f"{meta.get('format')!r}, items list {'items' in meta})")
     images, boxes, ranges = [], [], []
     for item in meta["items"]:
         path = root / item["image"]
@@ -248,11 +273,19 @@ def load_dataset(root: str | Path) -> LoadedDataset:
                 raise ValueError(f"{path.stem}.txt line {n}: expected '0 cx cy w h', got "
                                  f"{line!r}")
             cx, cy, bw, bh = (float(x) for x in parts[1:])
-            bs.append(from_yolo(cx, cy, bw, bh, w, h))
+            box = from_yolo(cx, cy, bw, bh, w, h)
+            if not (0.0 <= cx <= 1.0 and 0.0 <= cy <= 1.0 and bw > 0.0 and bh > 0.0
+                    and box[2] > box[0] and box[3] > box[1]):
+                raise ValueError(f"{path.stem}.txt line {n}: box {line!r} is empty or its "
+                                 "centre is outside the image")
+            bs.append(box)
         rs = [float(r) for r in item.get("box_ranges_m", [])]
         if len(rs) != len(bs):
             raise ValueError(f"{path.stem}: {len(bs)} labels but {len(rs)} ranges in "
                              f"dataset.json")
+        if images and rgb.shape != images[0].shape:
+            raise ValueError(f"{path}: {rgb.shape[1]}x{rgb.shape[0]}, but the first image is "
+                             f"{images[0].shape[1]}x{images[0].shape[0]}: one size per dataset")
         images.append(rgb)
         boxes.append(bs)
         ranges.append(rs)

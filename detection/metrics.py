@@ -31,6 +31,11 @@ def iou(a: Box, b: Box) -> float:
     return inter / union if union > 0 else 0.0
 
 
+def _check_iou_threshold(iou_threshold: float) -> None:
+    if not 0.0 < iou_threshold <= 1.0:
+        raise ValueError(f"iou_threshold {iou_threshold} outside (0, 1]")
+
+
 def _match_index(dets: Sequence[Detection], gts: Sequence[Box], iou_threshold: float
                  ) -> list[int]:
     """Per detection (in the given order), the index of the ground truth it matched or -1."""
@@ -60,6 +65,7 @@ def average_precision(detections: Sequence[Sequence[Detection]],
                       ) -> float:
     """AP of all detections over the images: the area under the precision-recall curve with
     precision made monotone (VOC 2010+ all-point interpolation). 0 with no ground truth."""
+    _check_iou_threshold(iou_threshold)
     n_gt = sum(len(g) for g in ground_truth)
     if n_gt == 0:
         return 0.0
@@ -87,6 +93,7 @@ def detection_counts(detections: Sequence[Sequence[Detection]],
     plus ``map50`` over all detections."""
     if len(detections) != len(ground_truth):
         raise ValueError(f"{len(detections)} detection lists for {len(ground_truth)} images")
+    _check_iou_threshold(iou_threshold)
     tp = fp = fn = tn = 0
     for dets, gts in zip(detections, ground_truth, strict=True):
         kept = sorted((d for d in dets if d[1] >= score_threshold), key=lambda d: -d[1])
@@ -111,9 +118,14 @@ def recall_by_range(detections: Sequence[Sequence[Detection]],
                     edges_m: Sequence[float], score_threshold: float = 0.5,
                     iou_threshold: float = 0.5) -> list[dict[str, Any]]:
     """Recall of the drones whose range falls in each [edges[k], edges[k+1]) bin."""
+    _check_iou_threshold(iou_threshold)
+    if len(edges_m) < 2 or any(b <= a for a, b in zip(edges_m, edges_m[1:], strict=False)):
+        raise ValueError(f"range edges {tuple(edges_m)} must be two or more, increasing")
     found = np.zeros(len(edges_m) - 1, int)
     total = np.zeros(len(edges_m) - 1, int)
     for dets, gts, rs in zip(detections, ground_truth, ranges_m, strict=True):
+        if len(rs) != len(gts):
+            raise ValueError(f"{len(rs)} ranges for {len(gts)} boxes of one image")
         kept = sorted((d for d in dets if d[1] >= score_threshold), key=lambda d: -d[1])
         used = set(_match_index(kept, gts, iou_threshold))
         for j, r in enumerate(rs):

@@ -58,7 +58,7 @@ class GridDetector(nn.Module):
             _block(3 * w, 3 * w, dilation=4),
             _block(3 * w, 3 * w))
         self.head = nn.Conv2d(3 * w, 5, 1)
-        # Start with every cell saying "no drone" at 1 %: the focal loss' prior.
+        # Start with every cell giving P(drone) = 1 %: the focal loss' prior.
         bias = self.head.bias
         assert bias is not None
         with torch.no_grad():
@@ -97,7 +97,9 @@ def encode_targets(boxes: Sequence[Sequence[Box]], grid_hw: tuple[int, int]
 def detection_loss(out: torch.Tensor, obj: torch.Tensor, box: torch.Tensor,
                    gamma: float = 2.0) -> tuple[torch.Tensor, dict[str, float]]:
     """Focal objectness loss over all cells plus centre (BCE) and size (smooth L1) losses
-    over the cells holding a box, each normalised by the number of boxes."""
+    over the cells holding a box, each normalised by the number of boxes. The focal weight
+    alpha is 0.75 on the cells holding a box and 0.25 on the others (RetinaNet's 0.25 is on
+    its positives; here one cell per drone is positive among 576, so they get the weight)."""
     logit = out[:, 0]
     n_pos = obj.sum().clamp(min=1.0)
     p = torch.sigmoid(logit)
@@ -211,12 +213,19 @@ def load_detector(path: str | Path | None = None) -> DroneDetector:
     p = Path(path) if path else PRETRAINED
     if not p.is_file():
         raise FileNotFoundError(f"no detector checkpoint at {p}")
-    data = torch.load(p, map_location="cpu", weights_only=True)
+    try:
+        data = torch.load(p, map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises many kinds for a file that is not its own
+        raise ValueError(f"{p}: not a detector checkpoint (unreadable: {exc})") from None
     if not isinstance(data, dict) or data.get("format") != CHECKPOINT_FORMAT:
         raise ValueError(f"{p}: not a detector checkpoint (format {CHECKPOINT_FORMAT})")
-    net = GridDetector(int(data["width"]))
-    net.load_state_dict(data["state_dict"])
-    return DroneDetector(net, float(data["score_threshold"]), dict(data.get("info", {})))
+    try:
+        net = GridDetector(int(data["width"]))
+        net.load_state_dict(data["state_dict"])
+        return DroneDetector(net, float(data["score_threshold"]), dict(data.get("info", {})))
+    except (KeyError, RuntimeError, TypeError) as exc:
+        raise ValueError(f"{p}: not a detector checkpoint ({type(exc).__name__}: {exc})"
+                         ) from None
 
 
 _SHARED: dict[str, DroneDetector] = {}

@@ -339,23 +339,21 @@ def build_detector_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("evaluate", help="Table A-3 metrics and mAP@0.5 on a dataset folder")
     p.add_argument("detector", help="detector checkpoint, or 'pretrained' (the shipped one)")
     p.add_argument("data", type=Path, help="dataset folder")
-    p.add_argument("--score-threshold", type=float, default=None,
+    p.add_argument("--score_threshold", type=float, default=None,
                    help="score a detection needs (default: the checkpoint's)")
     p.add_argument("--json", action="store_true", help="print one JSON object as last line")
     return parser
 
 
 def _cmd_detector(argv: list[str]) -> int:
-    from agents.train import with_overrides
+    from agents.train import config_overrides, with_overrides
 
     args = build_detector_parser().parse_args(argv)
-    given = {k: tuple(v) if isinstance(v, list) else v for k, v in vars(args).items()
-             if k not in ("action", "out", "train_dir", "val_dir", "json", "detector", "data",
-                          "score_threshold")}
     try:
         if args.action == "dataset":
             from detection.dataset import DatasetConfig, write_dataset
 
+            given = config_overrides(vars(args), DatasetConfig)
             summary = write_dataset(args.out, with_overrides(DatasetConfig(), given))
             result: dict[str, Any] = {"out": str(args.out), **summary["counts"]}
             if not args.json:
@@ -364,6 +362,7 @@ def _cmd_detector(argv: list[str]) -> int:
         elif args.action == "train":
             from detection.train import DetectorTrainConfig, train_detector
 
+            given = config_overrides(vars(args), DetectorTrainConfig)
             cfg = with_overrides(DetectorTrainConfig(), given)
             result = train_detector(args.train_dir, args.val_dir, args.out, cfg,
                                     log=(lambda m: print(m, file=sys.stderr)) if args.json
@@ -375,6 +374,8 @@ def _cmd_detector(argv: list[str]) -> int:
 
             det = load_detector(None if args.detector == "pretrained" else args.detector)
             if args.score_threshold is not None:
+                if not 0.0 < args.score_threshold < 1.0:
+                    raise ValueError(f"--score_threshold {args.score_threshold} outside (0, 1)")
                 det.score_threshold = args.score_threshold
             result = evaluate_detector(det, load_dataset(args.data))
             if not args.json:

@@ -29,14 +29,32 @@ from detection.model import (
 )
 from sim_bridge.camera import CameraConfig, PinholeCamera
 from sim_bridge.envs.observations import projected_box
-from sim_bridge.frames import quat_from_euler
+from sim_bridge.frames import quat_from_euler, quat_rotate_inverse
 from sim_bridge.world import BoxObstacle, Geofence, build_world
 
 
 # -- auto-labelling ----------------------------------------------------------------------
-def test_projection_chain_matches_the_camera_model():
-    """The thesis' world -> body -> camera -> pixel chain, written out, equals the camera's
-    own projection on random poses, with and without a pitched mount."""
+def _thesis_chain(cam, point_ned, pos_ned, q):
+    """The thesis' auto-labelling chain written out: world -> body (inverse attitude), less
+    the mount offset, body -> camera (the mount's pitch; x right, y down, z forward), pinhole,
+    top-left origin; None outside the field of view."""
+    c = cam.config
+    rel = tuple(p - o for p, o in zip(point_ned, pos_ned, strict=True))
+    f, r, d = quat_rotate_inverse(q, rel)
+    f, r, d = f - c.offset_frd_m[0], r - c.offset_frd_m[1], d - c.offset_frd_m[2]
+    p = math.radians(c.pitch_deg)
+    z_cam = math.cos(p) * f - math.sin(p) * d
+    y_cam = math.sin(p) * f + math.cos(p) * d
+    if z_cam <= 0.0:
+        return None
+    u, v = cam.fx * r / z_cam + cam.cx, cam.fy * y_cam / z_cam + cam.cy
+    return (u, v) if 0.0 <= u < c.width and 0.0 <= v < c.height else None
+
+
+def test_camera_projection_is_the_thesis_labelling_chain():
+    """The camera's projection, which places and labels the dataset's drones, equals the
+    thesis' world -> body -> camera -> pixel chain on random poses, with and without a
+    pitched mount; a drone straight ahead lands on the image centre, one behind nowhere."""
     rng = np.random.default_rng(0)
     for pitch in (0.0, 20.0):
         cam = PinholeCamera(CameraConfig(pitch_deg=pitch))
@@ -45,24 +63,18 @@ def test_projection_chain_matches_the_camera_model():
             pos = tuple(rng.uniform(-5, 5, 3))
             q = quat_from_euler(*rng.uniform(-0.4, 0.4, 2), rng.uniform(-math.pi, math.pi))
             p = tuple(np.array(pos) + rng.uniform(-10, 10, 3))
-            got = labels.project_centre(cam, p, pos, q)
+            want = _thesis_chain(cam, p, pos, q)
             uv, _, inside = cam.project(np.array([p]), pos, q)
-            assert (got is not None) == bool(inside[0])
-            if got is not None:
-                assert got == pytest.approx(tuple(uv[0]), abs=1e-9)
+            assert (want is not None) == bool(inside[0])
+            if want is not None:
+                assert tuple(uv[0]) == pytest.approx(want, abs=1e-9)
                 checked += 1
         assert checked > 30
-
-
-def test_a_drone_straight_ahead_projects_to_the_image_centre():
     cam = PinholeCamera()
-    c = cam.config
-    # Level, facing north, drone 10 m ahead of the lens at the lens' height.
-    u, v = labels.project_centre(cam, (10.0 + c.offset_frd_m[0], 0.0, -4.0), (0.0, 0.0, -4.0),
-                                 quat_from_euler(0.0, 0.0, 0.0))
-    assert (u, v) == pytest.approx((c.width / 2, c.height / 2))
-    assert labels.project_centre(cam, (-10.0, 0.0, -4.0), (0.0, 0.0, -4.0),
-                                 quat_from_euler(0.0, 0.0, 0.0)) is None  # behind
+    level = quat_from_euler(0.0, 0.0, 0.0)
+    uv, _, inside = cam.project(np.array([(10.12, 0.0, -4.0)]), (0.0, 0.0, -4.0), level)
+    assert inside[0] and tuple(uv[0]) == pytest.approx((cam.cx, cam.cy))
+    assert not cam.in_view((-10.0, 0.0, -4.0), (0.0, 0.0, -4.0), level)
 
 
 def test_visible_box_is_the_rendered_drone_and_nothing_hidden():
@@ -113,6 +125,17 @@ def test_dataset_folder_round_trip_and_refusals(tmp_path):
     label.write_text("1 0.5 0.5 0.1 0.1\n")
     with pytest.raises(ValueError, match="expected '0 cx cy w h'"):
         load_dataset(tmp_path / "d")
+    label.write_text("0 1.2 0.5 0.1 0.1\n")
+    with pytest.raises(ValueError, match="outside the image"):
+        load_dataset(tmp_path / "d")
+    label.write_text("0 0.5 0.5 -0.1 0.1\n")
+    with pytest.raises(ValueError, match="empty"):
+        load_dataset(tmp_path / "d")
+    # A folder with images left by an interrupted run is refused, before anything is written.
+    (tmp_path / "e" / "images").mkdir(parents=True)
+    (tmp_path / "e" / "images" / "000000.png").write_bytes(b"x")
+    with pytest.raises(FileExistsError, match="not empty"):
+        write_dataset(tmp_path / "e", cfg)
     with pytest.raises(FileNotFoundError):
         load_dataset(tmp_path / "nothing")
 
@@ -124,6 +147,12 @@ def test_dataset_config_rejects_bad_values():
         DatasetConfig(negative_fraction=1.5)
     with pytest.raises(ValueError):
         DatasetConfig(range_m=(5.0, 2.0))
+    with pytest.raises(ValueError, match="pairs"):
+        DatasetConfig(range_m=(3.0,))
+    with pytest.raises(ValueError, match="tilt_deg"):
+        DatasetConfig(tilt_deg=-1.0)
+    with pytest.raises(ValueError, match="99 worlds"):
+        DatasetConfig(worlds_per_scenario=100)
 
 
 # -- metrics -----------------------------------------------------------------------------
@@ -157,6 +186,11 @@ def test_counts_and_average_precision_by_hand():
     assert (m["TP"], m["FP"], m["FN"], m["TN"]) == (1, 1, 2, 2)
     with pytest.raises(ValueError):
         detection_counts(dets[:2], gts)
+    with pytest.raises(ValueError, match="iou_threshold"):
+        detection_counts(dets, gts, iou_threshold=0.0)
+    # Two detections of one drone: one TP, the other a FP.
+    m = detection_counts([[((0, 0, 10, 10), 0.9), ((0, 0, 10, 9), 0.8)]], [[g1]])
+    assert (m["TP"], m["FP"], m["FN"], m["TN"]) == (1, 1, 0, 0)
 
 
 def test_recall_by_range_by_hand():
@@ -167,6 +201,13 @@ def test_recall_by_range_by_hand():
     assert [r["drones"] for r in rows] == [3, 0, 1]
     assert rows[0]["recall"] == pytest.approx(2 / 3)
     assert rows[1]["recall"] is None and rows[2]["recall"] == 0.0
+    # A range on a bin edge belongs to the upper bin; bad inputs are refused.
+    edge = recall_by_range([[]], [[(0, 0, 4, 4)]], [[5.0]], (0.0, 5.0, 10.0))
+    assert [r["drones"] for r in edge] == [0, 1]
+    with pytest.raises(ValueError, match="ranges for"):
+        recall_by_range([[]], [[(0, 0, 4, 4)]], [[1.0, 2.0]], (0.0, 5.0))
+    with pytest.raises(ValueError, match="increasing"):
+        recall_by_range([[]], [[]], [[]], (5.0, 0.0))
 
 
 # -- network -----------------------------------------------------------------------------
@@ -232,6 +273,13 @@ def test_checkpoint_round_trip(tmp_path):
     torch.save({"format": 99}, tmp_path / "bad.pt")
     with pytest.raises(ValueError, match="not a detector checkpoint"):
         load_detector(tmp_path / "bad.pt")
+    (tmp_path / "text.pt").write_text("not a checkpoint at all")
+    with pytest.raises(ValueError, match="not a detector checkpoint"):
+        load_detector(tmp_path / "text.pt")
+    data = torch.load(tmp_path / "d.pt", weights_only=True)
+    torch.save(dict(data, width=16), tmp_path / "wide.pt")  # weights of width 8
+    with pytest.raises(ValueError, match="not a detector checkpoint"):
+        load_detector(tmp_path / "wide.pt")
     with pytest.raises(FileNotFoundError):
         load_detector(tmp_path / "missing.pt")
 
@@ -264,27 +312,44 @@ def test_counter3d_with_the_detector_in_the_loop():
     env = gym.make("counterdrone/Counter3D-v0", scenario="thesis/ch6-model3",
                    detection_source="detector").unwrapped
     truth = gym.make("counterdrone/Counter3D-v0", scenario="thesis/ch6-model3").unwrapped
-    seen = 0
+    from sim_bridge.envs.observations import scale_box
+
+    seen = close = 0
     for seed in range(4):
         o, info = env.reset(seed=seed)
         o_t, info_t = truth.reset(seed=seed)
         assert info["detection_source"] == "detector"
         assert info_t["detection_source"] == "ground_truth_projection"
-        # Same flight, same depth: the images differ only where a box was painted.
-        same = o["image"] == o_t["image"]
-        assert same.mean() > 0.9
-        seen += info["detected"]
-        if info["detected"]:
-            assert (o["image"] == 255).sum() > 0
-        for _ in range(3):
+        for k in range(4):
+            # Same flight, same depth: the images differ only where a box was painted.
+            assert (o["image"] == o_t["image"]).mean() > 0.9
+            frame = env._frame
+            assert frame.rgb is not None and env._frame_window is None
+            box = env._detector.best_box(frame.rgb)
+            assert info["detected"] == (box is not None)
+            k_target = [v for v in env.ss.vehicles if v is not env.ss.learner].index(env.ss.target)
+            truth_box = labels.visible_boxes(np.where(frame.drone_index == k_target, 0, -1), 1)[0]
+            if box is not None:
+                seen += 1
+                # The painted box is the detector's, scaled into the 84 x 84 image, and the
+                # detector's box is on the target.
+                u0, v0, u1, v1 = scale_box(box, (256, 144), (84, 84))
+                assert (o["image"][v0:v1, u0:u1] == 255).all()
+                assert truth_box is not None and iou(box, truth_box) >= 0.3
+                close += 1
+            if k == 3:
+                break
             o, _, term, trunc, info = env.step(0)
-            truth.step(0)
-            seen += info["detected"]
+            o_t, *_ = truth.step(0)
             if term or trunc:
                 break
-    assert seen >= 4  # the target starts 8-14 m straight ahead
+    assert seen >= 4 and close == seen  # the target starts 8-14 m straight ahead
     with pytest.raises(ValueError, match="detection_source"):
         gym.make("counterdrone/Counter3D-v0", detection_source="oracle")
+    with pytest.raises(ValueError, match="nothing in this environment uses"):
+        gym.make("counterdrone/Counter3D-v0", detection_source="detector")  # Model-1: none
+    with pytest.raises(ValueError, match="navigation"):
+        gym.make("counterdrone/Navigation-v0", detection_source="detector", detection=True)
 
 
 def test_detector_cli_dataset_and_evaluate(tmp_path, capsys):
@@ -310,3 +375,37 @@ def test_udp_agent_refuses_the_detector_it_cannot_feed():
     cfg = EnvConfig(detection=True, detection_source="detector")
     with pytest.raises(ValueError, match="world channel"):
         counter3d_decider(None, lambda obs: 0, cfg, Geofence(), PinholeCamera())  # type: ignore[arg-type]
+
+
+def test_detector_training_run_files_best_epoch_and_threshold(tmp_path):
+    """A tiny run through the CLI: every file written, the best epoch the one of the highest
+    validation mAP@0.5, a given score threshold saved with the detector."""
+    from scenarios.cli import main
+
+    for name, seed in (("t", 11), ("v", 12)):
+        write_dataset(tmp_path / name, DatasetConfig(images=8, seed=seed, worlds_per_scenario=1,
+                                                     range_m=(2.0, 6.0)))
+    assert main(["detector", "train", str(tmp_path / "t"), str(tmp_path / "v"), "--out",
+                 str(tmp_path / "run"), "--epochs", "2", "--width", "4", "--batch_size", "4",
+                 "--score_threshold", "0.35", "--json"]) == 0
+    run = tmp_path / "run"
+    assert sorted(p.name for p in run.iterdir()) == ["detector.pt", "history.csv", "last.pt",
+                                                      "summary.json"]
+    history = (run / "history.csv").read_text().strip().splitlines()
+    assert len(history) == 3
+    summary = json.loads((run / "summary.json").read_text())
+    maps = [float(line.split(",")[history[0].split(",").index("val_map50")])
+            for line in history[1:]]
+    assert summary["best_epoch"] == 1 + int(np.argmax(maps))
+    assert load_detector(run / "detector.pt").score_threshold == 0.35
+    assert load_detector(run / "detector.pt").info["epoch"] == summary["best_epoch"]
+
+
+def test_best_f1_threshold_by_hand():
+    from detection.train import best_f1_threshold
+
+    g = (0, 0, 10, 10)
+    # A true detection at 0.62, false alarms at 0.3 and 0.9. F1: 0.5 up to 0.30 (two false
+    # alarms), 2/3 from 0.35 to 0.60 (one), 0 above 0.62; the lowest of the best is 0.35.
+    dets = [[(g, 0.62)], [((50, 50, 60, 60), 0.3)], [((50, 50, 60, 60), 0.9)]]
+    assert best_f1_threshold(dets, [[g], [], []]) == pytest.approx(0.35)

@@ -62,7 +62,8 @@ class EnvConfig:
     the thesis' models had it; any drone it sees, best score first)."""
     detector: str = ""
     """Detector checkpoint for ``detection_source = "detector"``; empty: the shipped one
-    (``detection/pretrained/drone-detector.pt``)."""
+    (``detection/pretrained/drone-detector.pt``). It runs with torch's thread setting of the
+    process (the trainer's ``torch_threads``)."""
     dart_circles: bool = False
     """Draw dart-board rings in the painted box (Chapter VII DRL-2D)."""
     detection_reward: float = 0.0
@@ -116,6 +117,12 @@ class EnvConfig:
         if self.detection_source not in DETECTION_SOURCES:
             raise ValueError(f"detection_source {self.detection_source!r} not one of "
                              f"{DETECTION_SOURCES}")
+        if self.detection_source == "detector" and (
+                self.kind == "navigation" or not (self.detection or self.detection_reward
+                                                  or self.attack_mode)):
+            raise ValueError("detection_source 'detector': nothing in this environment uses "
+                             "a detection (set detection, detection_reward or attack_mode; "
+                             "navigation has no target)")
         if self.max_steps < 1 or self.agent_period_s <= 0:
             raise ValueError("max_steps and agent_period_s must be positive")
         if self.image_width < 36 or self.image_height < 36:

@@ -79,7 +79,8 @@ def projected_box(camera: PinholeCamera, target_ned: tuple[float, float, float],
                   pos_ned: tuple[float, float, float], q: Quat, half_size_m: float = 0.3,
                   half_height_m: float = 0.1) -> tuple[int, int, int, int] | None:
     """Pixel box (u0, v0, u1, v1) of the target's 3D bounding box, clipped to the image, or
-    None when the target's centre is not in view (the detector's auto-labelling rule)."""
+    None when the target's centre is not in view (the thesis' auto-labelling rule; the
+    detector's labels are the tight box of the visible pixels, ``detection.labels``)."""
     n, e, d = target_ned
     _, _, centre_in = camera.project(np.array([target_ned]), pos_ned, q)
     if not centre_in[0]:

@@ -279,7 +279,11 @@ class Counter3DEnv(_ThesisEnv):
     Observation ``Dict``:
     - ``image``: uint8 (H, W) nearness of the front depth camera (255 near, 0 at
       ``depth_range_m`` or sky); 256 x 144 without detection, 84 x 84 with ``detection``
-      (then the target's projected box is painted white). A white grid when within
+      (then a box is painted white: with ``detection_source`` ``ground_truth`` the target's
+      projected box when some of it is visible, with ``detector`` the detector's best box on
+      the 256 x 144 RGB frame, whichever drone it is, a false alarm included). ``detected``
+      (info, the ``detection_reward``, the attack dash) means such a box was painted.
+      A white grid when within
       ``grid_threshold_m`` (1 m) of a wall, white bands on top / at the bottom near the
       ceiling / the ground.
     - ``scalars``: float32 [dx, dy, dz, dt]: target minus learner position (NED, m), and the
@@ -336,7 +340,8 @@ class Counter2DEnv(_ThesisEnv):
       nearness image; top 10 rows white but for a 3 x 10 black bar whose column is linear in
       the track angle (column 0 at -180 deg, 48-49 at 0, 97 at +180). Within
       ``grid_threshold_m`` (4 m) of a wall a white grid, thicker when closer. With
-      ``detection`` the target's box is painted on the depth part (dart circles in Ch VII).
+      ``detection`` the box of ``detection_source`` (as Counter3D's) is painted on the depth
+      part before it is cropped (dart circles in Ch VII).
     - ``scalars``: float32 [vx, vy, dx, dy, dt, psi, zeta, dg_xmin, dg_xmax, dg_ymin,
       dg_ymax]: learner velocity (m/s), target offset and distance (m), track angle psi
       (bearing to target minus heading, rad, [-pi, pi]), elevation angle zeta (rad), distances
