@@ -255,7 +255,9 @@ def load_dataset(root: str | Path) -> LoadedDataset:
     if meta.get("format") != FORMAT_VERSION or not isinstance(meta.get("items"), list):
         raise ValueError(f"{index}: not a format-{FORMAT_VERSION} dataset index (format "
                          f"{meta.get('format')!r}, items list {'items' in meta})")
-    images, boxes, ranges = [], [], []
+    images: list[np.ndarray] = []
+    boxes: list[list[Box]] = []
+    ranges: list[list[float]] = []
     for item in meta["items"]:
         path = root / item["image"]
         bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
