@@ -32,9 +32,8 @@ from scenarios.presets import resolve
 from sim_bridge.bridge import SimLoop, open_tlog, parse_scenario_tag
 from sim_bridge.camera import depth_to_nearness
 from sim_bridge.envs.core import EnvConfig
-from sim_bridge.envs.observations import projected_box
 from sim_bridge.envs.rewards import reward_ch6
-from sim_bridge.envs.thesis import counter3d_observation
+from sim_bridge.envs.thesis import counter3d_observation, ground_truth_box
 from sim_bridge.frames import quat_from_euler, wrap_pi
 from sim_bridge.scenario_sim import ScenarioSim
 
@@ -156,7 +155,8 @@ def _observe(ss: ScenarioSim, cfg: EnvConfig) -> tuple[dict[str, np.ndarray], fl
         assert frame.rgb is not None
         box = shared_detector(cfg.detector or None).best_box(frame.rgb)
     elif cfg.detection:
-        box = projected_box(ss.camera, target, pos, quat_from_euler(roll, pitch, yaw))
+        # The environments' rule: the projected box, when the target is not hidden.
+        box = ground_truth_box(ss, frame, None, target, pos, quat_from_euler(roll, pitch, yaw))
     near = depth_to_nearness(frame.depth_m, cfg.depth_range_m)
     obs = counter3d_observation(cfg, near, box, ss.world.geofence.distances(*pos), pos, target)
     return obs, math.dist(pos, target)

@@ -34,8 +34,9 @@ from sim_bridge.camera import Frame
 from sim_bridge.envs import observations as obs
 from sim_bridge.envs import rewards
 from sim_bridge.envs.core import EnvConfig, MavlinkPilotEnv, StepOutcome
-from sim_bridge.frames import heading_to_ned, wrap_pi
+from sim_bridge.frames import Quat, heading_to_ned, wrap_pi
 from sim_bridge.scenario import Scenario
+from sim_bridge.scenario_sim import ScenarioSim
 
 SCALAR_LIMIT = 1000.0
 """Bound of the scalar observations (m, m/s, rad); values are clipped into it."""
@@ -184,19 +185,8 @@ class _ThesisEnv(MavlinkPilotEnv):
             box = self._detector.best_box(self._frame.rgb)
             self._detected = box is not None
             return box  # type: ignore[no-any-return]
-        box = obs.projected_box(ss.camera, self.target_position(), self.learner_truth(),
-                                self.learner_quat())
-        if box is not None and ss.target is not None and self._frame is not None:
-            others = [v for v in ss.vehicles if v is not ss.learner]
-            k = others.index(ss.target)
-            frame: Frame | None = self._frame
-            if self._frame_window is not None:
-                # Only a crop was rendered: render where the target can appear as well.
-                win = ss.camera.drone_window(self.target_position(), self.learner_truth(),
-                                             self.learner_quat())
-                frame = ss.render(rgb=False, window=win) if win is not None else None
-            if frame is None or not (frame.drone_index == k).any():
-                box = None  # occluded
+        box = ground_truth_box(ss, self._frame, self._frame_window, self.target_position(),
+                               self.learner_truth(), self.learner_quat())
         self._detected = box is not None
         return box
 
@@ -216,6 +206,28 @@ class _ThesisEnv(MavlinkPilotEnv):
 
     def _reward(self, out: StepOutcome, dist: float) -> float:
         raise NotImplementedError
+
+
+def ground_truth_box(ss: ScenarioSim, frame: Frame | None,
+                     frame_window: tuple[int, int, int, int] | None,
+                     target: tuple[float, float, float], pos: tuple[float, float, float],
+                     q: Quat) -> tuple[int, int, int, int] | None:
+    """The target's projected box in the learner's camera image when some of the target is
+    visible in ``frame`` (rendered from that pose; ``frame_window`` the part of the image it
+    holds, None for all), None when out of view or hidden behind something."""
+    box = obs.projected_box(ss.camera, target, pos, q)
+    if box is None or ss.target is None or frame is None:
+        return box
+    others = [v for v in ss.vehicles if v is not ss.learner]
+    k = others.index(ss.target)
+    seen: Frame | None = frame
+    if frame_window is not None:
+        # Only a crop was rendered: render where the target can appear as well.
+        win = ss.camera.drone_window(target, pos, q)
+        seen = ss.render(rgb=False, window=win) if win is not None else None
+    if seen is None or not (seen.drone_index == k).any():
+        return None  # occluded
+    return box
 
 
 def _hold_alt_velocity(vn: float, ve: float, down: float, yaw: float) -> PositionTarget:
