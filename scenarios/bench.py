@@ -29,6 +29,9 @@ BENCH_ENVS = {
     "Navigation": ("counterdrone/Navigation-v0", "thesis/ch4-nav-1drones"),
     "Counter2D": ("counterdrone/Counter2D-v0", "thesis/ch5-case2.1"),
     "Counter3D": ("counterdrone/Counter3D-v0", "thesis/ch6-model1"),
+    # Chapter VI Models 2-9 as the thesis ran them: the trained detector on the RGB frame
+    # every step (the same env with the ground-truth box: thesis/ch6-model3).
+    "Counter3D+detector": ("counterdrone/Counter3D-v0", "thesis/ch6-model3-detector"),
 }
 
 PARTS = {
@@ -43,6 +46,7 @@ PARTS = {
     "observation": ("observations.py", "cv2"),
     "reward": ("rewards.py",),
     "traffic_and_events": ("traffic.py", "events.py", "world.py"),
+    "detector": ("detection/", "torch"),
 }
 
 

@@ -460,7 +460,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("bench", help="environment throughput benchmark")
     p.add_argument("--steps", type=int, default=30, help="env steps per measurement")
     p.add_argument("--vector-steps", type=int, default=20, help="steps of the 2-process test")
-    p.add_argument("--env", action="append", choices=["Navigation", "Counter2D", "Counter3D"],
+    p.add_argument("--env", action="append",
+                   choices=["Navigation", "Counter2D", "Counter3D", "Counter3D+detector"],
                    help="only these environments (repeatable)")
     p.add_argument("--json", action="store_true", help="print one JSON object as last line")
     p.set_defaults(func=_cmd_bench)

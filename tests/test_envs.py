@@ -347,6 +347,15 @@ def test_bench_reports_every_figure_on_one_core():
     assert e["renderer"] in ("raster", "open3d")
 
 
+def test_bench_names_match_the_cli_choices():
+    from scenarios.bench import BENCH_ENVS
+    from scenarios.cli import build_parser
+
+    bench_parser = build_parser()._subparsers._group_actions[0].choices["bench"]  # type: ignore[union-attr]
+    env_action = next(a for a in bench_parser._actions if a.dest == "env")
+    assert sorted(env_action.choices) == sorted(BENCH_ENVS)
+
+
 def _fly_tick_by_tick(patch):
     """Make envs built after this fly the reference way: every position-loop tick in Python,
     every poll and event check taken (``patch``: a monkeypatch or its context)."""
