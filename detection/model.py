@@ -11,6 +11,7 @@ cell an objectness logit, the box centre's offset in the cell and its log size r
 from __future__ import annotations
 
 import math
+import os
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -23,6 +24,15 @@ from torch.nn import functional as F
 from detection.labels import Box
 from detection.metrics import Detection, iou
 from sim_bridge.files import atomic_open
+
+def _single_thread_after_fork() -> None:
+    # A process forked after torch ran an OpenMP parallel region (gymnasium's AsyncVectorEnv
+    # forks its workers) hangs in its next parallel region (libgomp does not survive fork);
+    # one intra-op thread runs inline, without the pool. Env workers want one thread anyway.
+    torch.set_num_threads(1)
+
+
+os.register_at_fork(after_in_child=_single_thread_after_fork)
 
 STRIDE = 8
 """Pixels per grid cell."""

@@ -409,3 +409,31 @@ def test_best_f1_threshold_by_hand():
     # alarms), 2/3 from 0.35 to 0.60 (one), 0 above 0.62; the lowest of the best is 0.35.
     dets = [[(g, 0.62)], [((50, 50, 60, 60), 0.3)], [((50, 50, 60, 60), 0.9)]]
     assert best_f1_threshold(dets, [[g], [], []]) == pytest.approx(0.35)
+
+
+def test_forked_vector_env_runs_the_detector_after_the_parent_did():
+    """Regression: a worker forked (AsyncVectorEnv's default on Linux) after the parent ran
+    the detector on several torch threads hung in its first detection (libgomp after fork);
+    ``counterdrone bench`` hung so. Run in a subprocess so that a hang fails, not blocks."""
+    import subprocess
+    import sys
+    import textwrap
+
+    code = textwrap.dedent("""
+        import gymnasium as gym, numpy as np, torch
+        import sim_bridge.envs
+        from detection.model import shared_detector
+        torch.set_num_threads(2)
+        shared_detector().detect_batch(np.zeros((8, 144, 256, 3), np.uint8))
+        make = lambda: gym.make("counterdrone/Counter3D-v0",
+                                scenario="thesis/ch6-model3-detector")
+        v = gym.vector.AsyncVectorEnv([make, make], context="fork")
+        v.reset(seed=0)
+        v.step(np.array([0, 0]))
+        v.close()
+        print("finished")
+    """)
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=180)
+    assert run.returncode == 0, run.stderr[-2000:]
+    assert "finished" in run.stdout
