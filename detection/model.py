@@ -25,6 +25,7 @@ from detection.labels import Box
 from detection.metrics import Detection, iou
 from sim_bridge.files import atomic_open
 
+
 def _single_thread_after_fork() -> None:
     # A process forked after torch ran an OpenMP parallel region (gymnasium's AsyncVectorEnv
     # forks its workers) hangs in its next parallel region (libgomp does not survive fork);
