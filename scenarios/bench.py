@@ -16,6 +16,7 @@ import contextlib
 import cProfile
 import os
 import pstats
+import sys
 import time
 from collections.abc import Iterator
 from typing import Any
@@ -143,10 +144,18 @@ def one_core() -> Iterator[int]:
     except OSError:
         yield len(allowed)
         return
+    # torch (the detector) must not run a second intra-op thread on the same core: its
+    # OpenMP threads would take turns spinning (x20 slower than one thread).
+    torch = sys.modules.get("torch")
+    threads = torch.get_num_threads() if torch is not None else None
+    if torch is not None:
+        torch.set_num_threads(1)
     try:
         yield 1
     finally:
         os.sched_setaffinity(0, allowed)
+        if torch is not None and threads is not None:
+            torch.set_num_threads(threads)
 
 
 def bench(steps: int = 30, vector_steps: int = 20, only: list[str] | None = None

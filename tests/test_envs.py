@@ -347,6 +347,23 @@ def test_bench_reports_every_figure_on_one_core():
     assert e["renderer"] in ("raster", "open3d")
 
 
+def test_one_core_runs_torch_on_one_thread_and_restores_it():
+    """Regression: the Counter3D+detector bench row ran at 2 steps/s, two torch threads
+    taking turns on the one pinned core."""
+    import torch
+
+    from scenarios.bench import one_core
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        with one_core() as cpus:
+            assert cpus == 1 and torch.get_num_threads() == 1
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)
+
+
 def test_bench_names_match_the_cli_choices():
     from scenarios.bench import BENCH_ENVS
     from scenarios.cli import build_parser
