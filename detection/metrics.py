@@ -86,14 +86,9 @@ def average_precision(detections: Sequence[Sequence[Detection]],
     return float(np.sum((recall[1:] - recall[:-1]) * precision[1:]))
 
 
-def detection_counts(detections: Sequence[Sequence[Detection]],
-                     ground_truth: Sequence[Sequence[Box]], score_threshold: float = 0.5,
-                     iou_threshold: float = 0.5) -> dict[str, Any]:
-    """Table A-3's counts and rates for the detections scoring at least score_threshold,
-    plus ``map50`` over all detections."""
-    if len(detections) != len(ground_truth):
-        raise ValueError(f"{len(detections)} detection lists for {len(ground_truth)} images")
-    _check_iou_threshold(iou_threshold)
+def _counts(detections: Sequence[Sequence[Detection]], ground_truth: Sequence[Sequence[Box]],
+            score_threshold: float, iou_threshold: float) -> tuple[int, int, int, int]:
+    """TP, FP, FN, TN of the detections scoring at least score_threshold."""
     tp = fp = fn = tn = 0
     for dets, gts in zip(detections, ground_truth, strict=True):
         kept = sorted((d for d in dets if d[1] >= score_threshold), key=lambda d: -d[1])
@@ -102,10 +97,35 @@ def detection_counts(detections: Sequence[Sequence[Detection]],
         fp += len(hits) - sum(hits)
         fn += len(gts) - sum(hits)
         tn += not gts and not kept
-    total = tp + tn + fp + fn
+    return tp, fp, fn, tn
+
+
+def _f1(tp: int, fp: int, fn: int) -> tuple[float, float, float]:
     precision = tp / (tp + fp) if tp + fp else 0.0
     recall = tp / (tp + fn) if tp + fn else 0.0
     f1 = 2 * precision * recall / (precision + recall) if precision + recall else 0.0
+    return precision, recall, f1
+
+
+def f1_score(detections: Sequence[Sequence[Detection]], ground_truth: Sequence[Sequence[Box]],
+             score_threshold: float = 0.5, iou_threshold: float = 0.5) -> float:
+    """F1 of the detections scoring at least score_threshold (``detection_counts``' f1,
+    without computing the rest)."""
+    tp, fp, fn, _ = _counts(detections, ground_truth, score_threshold, iou_threshold)
+    return _f1(tp, fp, fn)[2]
+
+
+def detection_counts(detections: Sequence[Sequence[Detection]],
+                     ground_truth: Sequence[Sequence[Box]], score_threshold: float = 0.5,
+                     iou_threshold: float = 0.5) -> dict[str, Any]:
+    """Table A-3's counts and rates for the detections scoring at least score_threshold,
+    plus ``map50`` over all detections."""
+    if len(detections) != len(ground_truth):
+        raise ValueError(f"{len(detections)} detection lists for {len(ground_truth)} images")
+    _check_iou_threshold(iou_threshold)
+    tp, fp, fn, tn = _counts(detections, ground_truth, score_threshold, iou_threshold)
+    total = tp + tn + fp + fn
+    precision, recall, f1 = _f1(tp, fp, fn)
     return {"images": len(ground_truth), "TP": tp, "TN": tn, "FP": fp, "FN": fn,
             "accuracy": (tp + tn) / total if total else 0.0, "precision": precision,
             "recall": recall, "f1": f1,

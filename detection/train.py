@@ -20,7 +20,7 @@ import torch
 
 from detection.dataset import LoadedDataset, load_dataset
 from detection.labels import Box
-from detection.metrics import Detection, detection_counts, recall_by_range
+from detection.metrics import Detection, detection_counts, f1_score, recall_by_range
 from detection.model import (
     STRIDE,
     DroneDetector,
@@ -100,7 +100,7 @@ def best_f1_threshold(dets: list[list[Detection]], boxes: list[list[Box]],
     """The score threshold among 0.05, 0.10, ..., 0.95 with the highest F1 (the lowest of
     equal ones)."""
     grid = [round(0.05 * k, 2) for k in range(1, 20)]
-    f1 = [detection_counts(dets, boxes, t, iou_threshold)["f1"] for t in grid]
+    f1 = [f1_score(dets, boxes, t, iou_threshold) for t in grid]
     return grid[int(np.argmax(f1))]
 
 
@@ -109,9 +109,14 @@ def evaluate_detector(detector: DroneDetector, data: LoadedDataset, batch_size: 
     """Table A-3's counts and rates and mAP@0.5 of the detector on a dataset, plus the mean
     inference time per image on this machine."""
     dets, per_image_ms = _detections(detector, data, batch_size)
-    res = detection_counts(dets, data.boxes, detector.score_threshold, iou_threshold)
+    return _scores(dets, data, detector.score_threshold, iou_threshold, per_image_ms)
+
+
+def _scores(dets: list[list[Detection]], data: LoadedDataset, score_threshold: float,
+            iou_threshold: float, per_image_ms: float) -> dict[str, Any]:
+    res = detection_counts(dets, data.boxes, score_threshold, iou_threshold)
     res["recall_by_range"] = recall_by_range(dets, data.boxes, data.ranges_m, RANGE_BINS_M,
-                                             detector.score_threshold, iou_threshold)
+                                             score_threshold, iou_threshold)
     res["ms_per_image_batched"] = per_image_ms
     return res
 
@@ -158,13 +163,11 @@ def train_detector(train_dir: str | Path, val_dir: str | Path, out: str | Path,
             opt.step()
             sched.step()
             losses.append(parts["loss"])
-        net.eval()
+        dets, per_image_ms = _detections(DroneDetector(net), val, 64)  # sets eval mode
         threshold = cfg.score_threshold
         if threshold is None:
-            threshold = best_f1_threshold(_detections(DroneDetector(net), val, 64)[0],
-                                          val.boxes)
-        det = DroneDetector(net, threshold)
-        m = evaluate_detector(det, val)
+            threshold = best_f1_threshold(dets, val.boxes)
+        m = _scores(dets, val, threshold, 0.5, per_image_ms)
         row = {"epoch": epoch, "train_loss": float(np.mean(losses)), "score_threshold": threshold,
                "val_map50": m["map50"],
                "val_f1": m["f1"], "val_precision": m["precision"], "val_recall": m["recall"],

@@ -350,6 +350,15 @@ def test_counter3d_with_the_detector_in_the_loop():
         gym.make("counterdrone/Counter3D-v0", detection_source="detector")  # Model-1: none
     with pytest.raises(ValueError, match="navigation"):
         gym.make("counterdrone/Navigation-v0", detection_source="detector", detection=True)
+    from scenarios.presets import resolve
+    from sim_bridge.scenario import parse_scenario
+
+    small = resolve("thesis/ch6-model3-detector")
+    data = {"name": "small-camera", "camera": {"width": 128, "height": 72},
+            "learner": {"start": [0.0, 0.0, 4.0]}, "env": dict(small.extra["env"]),
+            "drone": [{"role": "target", "start": [11.0, 0.0, 5.0]}]}
+    with pytest.raises(ValueError, match="trained on 256x144 images"):
+        gym.make("counterdrone/Counter3D-v0", scenario=parse_scenario(data, "small.toml"))
 
 
 def test_detector_cli_dataset_and_evaluate(tmp_path, capsys):

@@ -76,6 +76,13 @@ class _ThesisEnv(MavlinkPilotEnv):
             from detection.model import shared_detector
 
             self._detector = shared_detector(cfg.detector or None)
+            trained_hw = self._detector.info.get("image_hw")
+            cam = sc.camera
+            if trained_hw and tuple(trained_hw) != (cam.height, cam.width):
+                raise ValueError(f"the detector was trained on {trained_hw[1]}x{trained_hw[0]} "
+                                 f"images, the camera of {sc.name!r} is {cam.width}x"
+                                 f"{cam.height}: train one on this camera's images "
+                                 "(counterdrone detector dataset/train)")
 
     def image_shape(self) -> tuple[int, int]:
         raise NotImplementedError
