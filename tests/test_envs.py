@@ -3,6 +3,7 @@ scripted baselines, bad configuration."""
 
 import dataclasses
 import math
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -491,3 +492,18 @@ def test_env_stretches_exact_when_misaligned_and_on_the_python_backend(
     got, want = flight(False), flight(True)
     assert want[1] and not want[2]  # landed and auto-disarmed in both
     assert got == want
+
+
+RESULT_VARIANTS = sorted(str(p) for p in
+                         (Path(__file__).resolve().parent.parent / "docs" / "scenarios").glob("*.toml"))
+
+
+@pytest.mark.parametrize("path", RESULT_VARIANTS)
+def test_the_results_variant_scenarios_still_load_and_run(path):
+    """The preset variants docs/results.md trains on (docs/scenarios/*.toml) stay valid."""
+    from scenarios.training import make_env
+
+    env = make_env(path)
+    obs, info = env.reset(seed=0)
+    assert env.observation_space.contains(obs)
+    env.close()
