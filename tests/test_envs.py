@@ -494,8 +494,8 @@ def test_env_stretches_exact_when_misaligned_and_on_the_python_backend(
     assert got == want
 
 
-RESULT_VARIANTS = sorted(str(p) for p in
-                         (Path(__file__).resolve().parent.parent / "docs" / "scenarios").glob("*.toml"))
+DOCS_SCENARIOS = Path(__file__).resolve().parent.parent / "docs" / "scenarios"
+RESULT_VARIANTS = sorted(str(p) for p in DOCS_SCENARIOS.glob("*.toml"))
 
 
 @pytest.mark.parametrize("path", RESULT_VARIANTS)
