@@ -33,11 +33,20 @@ from autopilot_emulator.control import (
     RateController,
     thrust_to_attitude,
 )
+from autopilot_emulator.estimator import NavigationEstimator
 from autopilot_emulator.messages import FRAME_BODY_NED, NavState, PositionTarget
 from autopilot_emulator.mixer import QuadXMixer
 from autopilot_emulator.params import Parameters
 from sim_bridge import native
-from sim_bridge.frames import FT_TO_M, GeoOrigin, Quat, Vec3, quat_from_euler, wrap_pi
+from sim_bridge.frames import (
+    FT_TO_M,
+    GeoOrigin,
+    Quat,
+    Vec3,
+    quat_from_euler,
+    quat_mul,
+    wrap_pi,
+)
 
 INNER_LOOPS = ("auto", "compiled", "python")
 
@@ -109,6 +118,27 @@ class Autopilot:
         self._fast_io: Any = None
         """The airframe whose OFFBOARD ticks the compiled loop runs (``enable_fast_tick``)."""
         self._fast_sp: PositionTarget | None = None
+        self.sensors: Any = None
+        """The vehicle's ``SensorSuite`` (``attach_sensors``); None: it flies on truth."""
+        self.estimator: NavigationEstimator | None = None
+        """The navigation estimator fed by ``sensors``; None on truth."""
+
+    def attach_sensors(self, sensors: Any) -> None:
+        """Fly on ``sensors`` (a ``sim_bridge.sensors.SensorSuite`` sampled at the position-loop
+        rate) through the navigation estimator instead of on the vehicle's true state: the
+        commander, the position loop and the telemetry then read the estimate. The compiled
+        OFFBOARD tick reads truth, so such a vehicle's position-loop ticks run in Python."""
+        if abs(sensors.tick_s - self.position_dt) > 1e-12:
+            raise ValueError(f"sensors sampled every {sensors.tick_s} s, the position loop runs "
+                             f"every {self.position_dt} s")
+        self.sensors = sensors
+        self.estimator = NavigationEstimator(self.params, self.position_dt)
+        self._fast_sp = None
+
+    def navigation_source(self, truth: Any) -> Any:
+        """What telemetry reads as the vehicle's state: ``truth`` (the airframe) on truth,
+        else the estimate (``EstimatedState``)."""
+        return truth if self.estimator is None else EstimatedState(self, truth)
 
     def _on_param(self, name: str, value: float) -> None:
         self.pos_ctrl.configure(self.params)
@@ -210,7 +240,24 @@ class Autopilot:
         if crash is not None:
             cmd.on_crash(crash, now)
         yaw = wrap_pi(yaw)
-        est = VehicleEstimate((n, e, d), (vn, ve, vd), roll, pitch, yaw)
+        ekf = self.estimator
+        yaw_err = 0.0
+        if ekf is None:
+            est = VehicleEstimate((n, e, d), (vn, ve, vd), roll, pitch, yaw)
+        else:
+            self.sensors.sample(now, (n, e, d), (vn, ve, vd), (roll, pitch, yaw),
+                                io.read_rates())
+            ekf.step(now, self.sensors, roll, pitch)
+            st = ekf.status
+            true_yaw = yaw
+            n, e, d, vn, ve, vd = ekf.position_velocity()
+            yaw = ekf.yaw
+            # The attitude loop holds the attitude it believes: the true attitude, turned by
+            # the heading error (its setpoints below are turned back by it).
+            yaw_err = wrap_pi(yaw - true_yaw)
+            est = VehicleEstimate((n, e, d), (vn, ve, vd), roll, pitch, yaw,
+                                  st.horizontal_valid and ekf.initialised,
+                                  st.vertical_valid and ekf.initialised)
         sp = cmd.update(now, self.position_dt, est)
         kind = sp.kind
         if kind == "off" or kind == "idle":
@@ -227,7 +274,7 @@ class Autopilot:
         self.yawspeed = sp.yawspeed
         c = self._c
         if kind == "attitude":
-            self.q_sp = qs = quat_from_euler(sp.roll, sp.pitch, yaw_sp)
+            self.q_sp = qs = quat_from_euler(sp.roll, sp.pitch, yaw_sp - yaw_err)
             self.thrust = sp.thrust
             if c is not None:
                 c.set_setpoint(qs[0], qs[1], qs[2], qs[3], self.thrust, self.yawspeed,
@@ -240,10 +287,15 @@ class Autopilot:
                 n, e, d, vn, ve, vd, p[0], p[1], p[2], v[0], v[1], v[2], a[0], a[1], a[2],
                 NAN if tilt is None else tilt, yaw_sp, self.yawspeed, cmd.landed)
             self.q_sp = (q0, q1, q2, q3)
+            if yaw_err != 0.0:
+                self.q_sp = q0, q1, q2, q3 = _turn_yaw(self.q_sp, -yaw_err)
+                c.set_setpoint(q0, q1, q2, q3, self.thrust, self.yawspeed, cmd.landed)
         else:
             thr = self.pos_ctrl.update((n, e, d), (vn, ve, vd), sp.pos, sp.vel, sp.acc,
                                        sp.tilt_max)
             self.q_sp, self.thrust = thrust_to_attitude(thr, yaw_sp)
+            if yaw_err != 0.0:
+                self.q_sp = _turn_yaw(self.q_sp, -yaw_err)
         cmd.thrust_sp = self.thrust
         return False
 
@@ -254,9 +306,9 @@ class Autopilot:
         and airframe's tick state handed over; False: its ticks run in Python."""
         af = self._fast_io
         cmd = self.commander
-        if (af is None or self._fixed_esc is not None or cmd.nav_state is not NavState.OFFBOARD
-                or not cmd.armed or cmd.landed or cmd.crashed is not None
-                or af.crashed is not None):
+        if (af is None or self.estimator is not None or self._fixed_esc is not None
+                or cmd.nav_state is not NavState.OFFBOARD or not cmd.armed or cmd.landed
+                or cmd.crashed is not None or af.crashed is not None):
             return False  # (fixed ESC: off or idle since the last tick, till the next)
         sp = cmd._offboard_sp
         if sp is None:
@@ -310,6 +362,36 @@ class Autopilot:
     def fixed_esc(self) -> float | None:
         """The ESC command every motor gets while off or idle; None while controlled."""
         return self._fixed_esc
+
+
+def _turn_yaw(q: Quat, angle: float) -> Quat:
+    """``q`` turned by ``angle`` about the NED down axis (applied on the world side)."""
+    h = 0.5 * angle
+    return quat_mul((math.cos(h), 0.0, 0.0, math.sin(h)), q)
+
+
+class EstimatedState:
+    """The vehicle's state as its autopilot knows it, read like an airframe (telemetry):
+    position and velocity from the estimator, heading estimated, roll, pitch and body rates
+    as the attitude loop flies on them."""
+
+    def __init__(self, autopilot: Autopilot, truth: Any) -> None:
+        self.autopilot = autopilot
+        self.truth = truth
+
+    def read_rates(self) -> Vec3:
+        return self.truth.read_rates()  # type: ignore[no-any-return]
+
+    def read_euler(self) -> Vec3:
+        roll, pitch, _ = self.truth.read_euler()
+        ekf = self.autopilot.estimator
+        assert ekf is not None
+        return roll, pitch, ekf.yaw
+
+    def read_position_velocity(self) -> tuple[float, float, float, float, float, float]:
+        ekf = self.autopilot.estimator
+        assert ekf is not None
+        return ekf.position_velocity()
 
 
 def _choose_inner_loop(choice: str) -> str:

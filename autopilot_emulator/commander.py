@@ -49,6 +49,9 @@ NAN = float("nan")
 _isnan = math.isnan
 _MANUAL_STATES = (NavState.MANUAL, NavState.STABILIZED, NavState.ALTCTL, NavState.POSCTL)
 """NavState.is_manual's states, for a test by identity in the periodic update."""
+_POSITION_STATES = (NavState.POSCTL, NavState.OFFBOARD, NavState.AUTO_TAKEOFF,
+                    NavState.AUTO_LOITER, NavState.AUTO_RTL, NavState.AUTO_LAND)
+"""Modes that need a horizontal position estimate (PX4's mode requirements)."""
 MAX_POSITION_M = 10_000.0
 """Offboard positions beyond this distance from the origin are refused as nonsense."""
 MAX_ACCEL_M_S2 = 20.0
@@ -85,13 +88,18 @@ class ControlSetpoint:
 
 @dataclass(slots=True)
 class VehicleEstimate:
-    """The navigation solution the commander works from (truth in this simulator)."""
+    """The navigation solution the commander works from: the estimator's, or the truth of a
+    vehicle flying on ``ideal`` sensors."""
 
     pos: tuple[float, float, float] = (0.0, 0.0, 0.0)
     vel: tuple[float, float, float] = (0.0, 0.0, 0.0)
     roll: float = 0.0
     pitch: float = 0.0
     yaw: float = 0.0
+    horizontal_valid: bool = True
+    """The horizontal position and velocity are aided (GPS fused within EKF2_NOAID_TOUT)."""
+    vertical_valid: bool = True
+    """The height is aided (baro or GPS height fused within EKF2_NOAID_TOUT)."""
 
 
 @dataclass
@@ -133,6 +141,8 @@ class Commander:
         self.landed = True
         self.crashed: str | None = None
         self.failsafe: str | None = None
+        self._descend = False
+        """AUTO.LAND without a horizontal position (the position-loss failsafe)."""
         self.home: Home | None = None
         self.est = VehicleEstimate()
         self.thrust_sp = 0.0
@@ -255,6 +265,10 @@ class Commander:
         state = self.nav_state
         if state in (NavState.AUTO_LAND, NavState.AUTO_RTL):
             return f"arming not allowed in {state.px4_name}"
+        if not self.est.vertical_valid:
+            return "no valid height estimate"
+        if state in _POSITION_STATES and not self.est.horizontal_valid:
+            return "no valid global position estimate"
         if state is NavState.OFFBOARD and not self.offboard_stream_ok(now):
             return "offboard setpoints missing"
         if state.is_manual:
@@ -286,6 +300,9 @@ class Commander:
                                 "no manual control input")
         if state is NavState.AUTO_RTL and self.home is None:
             return self._reject(TEMPORARILY_REJECTED, "Return denied: no home position")
+        if state in _POSITION_STATES and not self.est.horizontal_valid:
+            return self._reject(TEMPORARILY_REJECTED, f"Switching to {state.px4_name} denied: "
+                                "no valid position estimate")
         if state is NavState.AUTO_TAKEOFF:
             self._takeoff_target_down = self._takeoff_down(NAN)
         self.failsafe = None
@@ -320,6 +337,7 @@ class Commander:
         if state is not self.nav_state:
             self.nav_state = state
             self.mode_history.append((now, state))
+        self._descend = False
         pos = self.est.pos
         self._hold = pos
         self._hold_yaw = self.est.yaw
@@ -433,6 +451,18 @@ class Commander:
 
     def _failsafes(self, now: float) -> None:
         state = self.nav_state
+        est = self.est
+        if not est.horizontal_valid and state in _POSITION_STATES and not self._descend:
+            # PX4: a mode that needs a position cannot go on; with sticks, Altitude mode,
+            # else a descent without horizontal control (Land in the Descend variant).
+            if self.manual_ok(now):
+                self._fallback(1, "position estimate lost", now)
+            else:
+                self.failsafe = "position estimate lost"
+                self._say(SEV_CRITICAL, "Failsafe: position estimate lost, descending")
+                self._enter(NavState.AUTO_LAND, now)
+                self._descend = True
+            return
         if state is NavState.OFFBOARD:
             if now - self._offboard_time > self._pv["COM_OF_LOSS_T"]:
                 self._fallback(self.params["COM_OBL_RC_ACT"], "offboard setpoints lost", now)
@@ -505,6 +535,11 @@ class Commander:
         home_down = self.home.down_m if self.home else self._ground_down
         height = home_down - self.est.pos[2]
         speed = prm["MPC_Z_VEL_MAX_DN"] if height > prm["MPC_LAND_ALT1"] else prm["MPC_LAND_SPEED"]
+        if self._descend:
+            # No horizontal position: level attitude, descend at the landing speed.
+            return ControlSetpoint("position", vel=(NAN, NAN, speed), acc=(0.0, 0.0, NAN),
+                                   yaw=self._hold_yaw,
+                                   tilt_max=math.radians(prm["MPC_TILTMAX_LND"]))
         return ControlSetpoint("position", pos=(self._hold[0], self._hold[1], NAN),
                                vel=(NAN, NAN, speed), yaw=self._hold_yaw,
                                tilt_max=math.radians(prm["MPC_TILTMAX_LND"]))

@@ -83,6 +83,12 @@ ONBOARD_RATES_HZ: dict[str, float] = {
     "VFR_HUD": 10.0,
     "BATTERY_STATUS": 0.5,
 }
+SENSOR_RATES_HZ: dict[str, dict[str, float]] = {
+    "gcs": {"ESTIMATOR_STATUS": 1.0, "SCALED_PRESSURE": 1.0},
+    "onboard": {"ESTIMATOR_STATUS": 1.0, "SCALED_PRESSURE": 4.0, "HIGHRES_IMU": 50.0},
+}
+"""Streams added on a vehicle that flies on sensors (PX4 mavlink_main.cpp's normal and onboard
+sets). On truth they are served on request only."""
 QUIET_RATES_HZ: dict[str, float] = {"HEARTBEAT": HEARTBEAT_HZ}
 """Training links: only the heartbeat streams; the client asks for what it needs."""
 PROFILES: dict[str, dict[str, float]] = {
@@ -93,12 +99,16 @@ BATTERY_CELLS = 4
 BATTERY_CELL_MV = 4050
 """Reported cell voltage, mV (a 4S LiPo near full)."""
 
-# Simulated GNSS quality reported in GPS_RAW_INT (truth navigation, a good 3D fix).
+# GPS_RAW_INT of a vehicle on truth (``ideal``): an exact 3D fix, 1 cm accuracy claimed.
 GPS_FIX_TYPE = mavlink.GPS_FIX_TYPE_3D_FIX
-GPS_EPH_CM = 80
-"""Horizontal dilution x 100 reported (HDOP 0.8)."""
-GPS_EPV_CM = 120
 GPS_SATELLITES = 12
+GPS_HDOP_X100 = 80
+"""GPS_RAW_INT eph/epv carry HDOP/VDOP x 100 (PX4 does); the accuracy in metres goes in
+h_acc/v_acc (mm). Satellite geometry of a clear sky: HDOP 0.8, VDOP 1.2."""
+GPS_VDOP_X100 = 120
+GPS_LOST_S = 1.0
+"""GPS_RAW_INT reports no fix when the receiver sent nothing for this long, s."""
+STANDARD_PRESSURE_HPA = 1013.25
 
 FLIGHT_SW_VERSION = (1 << 24) | (15 << 16) | (0 << 8) | 0xFF
 """AUTOPILOT_VERSION.flight_sw_version: PX4 v1.15.0 release (type byte 255 = official)."""
@@ -136,6 +146,10 @@ SENSORS = (
     | _S.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS | _S.MAV_SYS_STATUS_AHRS
     | _S.MAV_SYS_STATUS_SENSOR_BATTERY | _S.MAV_SYS_STATUS_PREARM_CHECK
 )
+_SENSOR_BITS = {
+    "gyro": _S.MAV_SYS_STATUS_SENSOR_3D_GYRO, "accel": _S.MAV_SYS_STATUS_SENSOR_3D_ACCEL,
+    "mag": _S.MAV_SYS_STATUS_SENSOR_3D_MAG, "baro": _S.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE,
+    "gps": _S.MAV_SYS_STATUS_SENSOR_GPS}
 HEALTH_EXTRA = _S.MAV_SYS_STATUS_GEOFENCE
 """Health bits reported without the sensor being present: no geofence here, hence never
 breached (MAVProxy's fence module reads a missing health bit as a breach)."""
@@ -152,6 +166,9 @@ _STREAM_IDS = {
     "HOME_POSITION": mavlink.MAVLINK_MSG_ID_HOME_POSITION,
     "VFR_HUD": mavlink.MAVLINK_MSG_ID_VFR_HUD,
     "BATTERY_STATUS": mavlink.MAVLINK_MSG_ID_BATTERY_STATUS,
+    "ESTIMATOR_STATUS": mavlink.MAVLINK_MSG_ID_ESTIMATOR_STATUS,
+    "HIGHRES_IMU": mavlink.MAVLINK_MSG_ID_HIGHRES_IMU,
+    "SCALED_PRESSURE": mavlink.MAVLINK_MSG_ID_SCALED_PRESSURE,
 }
 _STREAM_NAMES = {v: k for k, v in _STREAM_IDS.items()}
 
@@ -369,11 +386,18 @@ class Endpoint:
     """PX4-style MAVLink endpoint of one autopilot; sysid from MAV_SYS_ID, compid 1."""
 
     def __init__(self, autopilot: Autopilot, state: StateSource,
-                 tlog: TlogWriter | None = None) -> None:
+                 tlog: TlogWriter | None = None, faults: Any = None) -> None:
+        from sim_bridge.faults import FaultInjector
+
         self.autopilot = autopilot
         self.commander: Commander = autopilot.commander
         self.params = autopilot.params
-        self.state = state
+        self.truth = state
+        """The vehicle's true state (the airframe): HIGHRES_IMU and SCALED_PRESSURE on truth."""
+        self.state = autopilot.navigation_source(state)
+        """What telemetry reports: the estimate (or the truth of a vehicle on truth)."""
+        self.faults = faults if faults is not None else FaultInjector(autopilot, state)
+        """Applies MAV_CMD_INJECT_FAILURE (``sim_bridge.faults.FaultInjector``)."""
         self.sysid = int(self.params["MAV_SYS_ID"])
         self.tlog = tlog
         self.links: list[Link] = []
@@ -413,6 +437,9 @@ class Endpoint:
     def add_link(self, transport: Transport, profile: str = "gcs", name: str = "") -> Link:
         """Serve MAVLink on an (already open) transport with PX4's ``profile`` stream rates."""
         link = Link(transport, self.sysid, profile, self.tlog, name)
+        if self.autopilot.sensors is not None:
+            for stream, hz in SENSOR_RATES_HZ.get(profile, {}).items():
+                link.set_interval(stream, _interval_us(hz), 0)
         if self.signing_key is not None:
             self._sign(link)
         self.links.append(link)
@@ -578,6 +605,8 @@ class Endpoint:
             res = self._request_message(link, mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION, 0, now)
         elif c == _CMD_GET_HOME:
             res = self._request_message(link, mavlink.MAVLINK_MSG_ID_HOME_POSITION, 0, now)
+        elif c == mavlink.MAV_CMD_INJECT_FAILURE:
+            res = self._inject_failure(cmd)
         else:
             try:
                 res = self.commander.handle_command(cmd, now)
@@ -585,6 +614,24 @@ class Endpoint:
                 self.rejected.add("handler_error")
                 res = Result(FAILED, f"command {c} failed: {exc}")
         self._ack(link, cmd, res)
+
+    def _inject_failure(self, cmd: CommandLong) -> Result:
+        """MAV_CMD_INJECT_FAILURE: param1 unit, param2 type, param3 instance; PX4 honours it
+        only with SYS_FAILURE_EN = 1 and answers DENIED otherwise."""
+        from sim_bridge.faults import FaultError
+
+        if self.params["SYS_FAILURE_EN"] != 1:
+            self.rejected.add("failure_injection_disabled")
+            return self._reject(DENIED, "Failure injection denied: SYS_FAILURE_EN is 0")
+        p = cmd.params
+        if not all(math.isfinite(x) for x in p[:3]):
+            return self._reject(DENIED, "Failure injection: unit, type and instance must be set")
+        try:
+            done = self.faults.inject_mavlink(int(p[0]), int(p[1]), int(p[2]))
+        except FaultError as exc:
+            return self._reject(UNSUPPORTED, f"Failure injection: {exc}")
+        self._say(mavlink.MAV_SEVERITY_WARNING, f"Failure injected: {done}")
+        return Result(ACCEPTED)
 
     def _ack(self, link: Link, cmd: CommandLong, res: Result) -> None:
         name = mavlink.enums["MAV_RESULT"][res.result].name
@@ -896,9 +943,24 @@ class Endpoint:
             health = 0
         elif cmd.arming_check(now):
             health &= ~mavlink.MAV_SYS_STATUS_PREARM_CHECK
+        health &= ~self._sensor_faults()
         mv = BATTERY_CELLS * BATTERY_CELL_MV
         return codec.sys_status_encode(SENSORS, SENSORS, health, 0, mv, -1, 100, 0, 0, 0, 0, 0,
                                        0)
+
+    def _sensor_faults(self) -> int:
+        """SYS_STATUS health bits of failed sensors and of a lost position solution."""
+        s = self.autopilot.sensors
+        if s is None:
+            return 0
+        bits = 0
+        for unit, bit in _SENSOR_BITS.items():
+            if s.faults[unit] != "ok":
+                bits |= bit
+        ekf = self.autopilot.estimator
+        if ekf is not None and not ekf.status.horizontal_valid:
+            bits |= mavlink.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL | mavlink.MAV_SYS_STATUS_AHRS
+        return bits
 
     def _extended_sys_state(self, codec: Any, now: float) -> Any:
         return codec.extended_sys_state_encode(mavlink.MAV_VTOL_STATE_UNDEFINED,
@@ -937,12 +999,81 @@ class Endpoint:
             hdg)
 
     def _gps_raw_int(self, codec: Any, now: float) -> Any:
-        n, e, d, vn, ve, vd = self.state.read_position_velocity()
+        """The receiver's latest fix (its own error, delay and accuracy), not the estimate;
+        on truth, the true position with a 1 cm accuracy."""
+        sensors = self.autopilot.sensors
+        if sensors is None:
+            n, e, d, vn, ve, vd = self.truth.read_position_velocity()
+            fix, h_acc, v_acc, vel_acc, sats = GPS_FIX_TYPE, 10, 10, 10, GPS_SATELLITES
+        else:
+            g = sensors.last_gps
+            if g is None:
+                return codec.gps_raw_int_encode(_us(now), mavlink.GPS_FIX_TYPE_NO_FIX, 0, 0, 0,
+                                                65535, 65535, 65535, 65535, 0)
+            n, e, d, vn, ve, vd = g
+            prof = sensors.profile
+            fresh = now - sensors.gps_time_s - sensors.gps_delay_s <= GPS_LOST_S
+            fix = GPS_FIX_TYPE if fresh else mavlink.GPS_FIX_TYPE_NO_FIX
+            h_acc = int(round(prof.gps_eph_m * 1000.0))
+            v_acc = int(round(prof.gps_epv_m * 1000.0))
+            vel_acc = max(10, int(round(prof.gps_vel_noise_h_m_s * 1000.0)))
+            sats = prof.gps_satellites if fresh else 0
         lat, lon, alt = self._geo(n, e, d)
         vel = min(int(round(math.hypot(vn, ve) * 100.0)), 65534)
         cog = int(round(math.degrees(math.atan2(ve, vn)) * 100.0)) % 36000 if vel > 10 else 65535
-        return codec.gps_raw_int_encode(_us(now), GPS_FIX_TYPE, lat, lon, alt, GPS_EPH_CM,
-                                        GPS_EPV_CM, vel, cog, GPS_SATELLITES)
+        return codec.gps_raw_int_encode(_us(now), fix, lat, lon, alt, GPS_HDOP_X100,
+                                        GPS_VDOP_X100, vel, cog, sats, 0, h_acc, v_acc, vel_acc)
+
+    def _estimator_status(self, codec: Any, now: float) -> Any:
+        ekf = self.autopilot.estimator
+        if ekf is None:  # truth: every solution valid, exact
+            return codec.estimator_status_encode(_us(now), ESTIMATOR_FLAGS_OK, 0, 0, 0, 0, 0, 0,
+                                                 0.0, 0.0)
+        st = ekf.status
+        flags = 0
+        if ekf.initialised:
+            flags |= mavlink.ESTIMATOR_ATTITUDE
+            if st.vertical_valid:
+                flags |= (mavlink.ESTIMATOR_VELOCITY_VERT | mavlink.ESTIMATOR_POS_VERT_ABS
+                          | mavlink.ESTIMATOR_PRED_POS_HORIZ_REL)
+            if st.horizontal_valid:
+                flags |= (mavlink.ESTIMATOR_VELOCITY_HORIZ | mavlink.ESTIMATOR_POS_HORIZ_REL
+                          | mavlink.ESTIMATOR_POS_HORIZ_ABS | mavlink.ESTIMATOR_PRED_POS_HORIZ_ABS)
+        if self.autopilot.sensors.faults["gps"] != "ok":
+            flags |= mavlink.ESTIMATOR_GPS_GLITCH
+        return codec.estimator_status_encode(
+            _us(now), flags, float(st.vel_test_ratio), float(st.pos_horiz_test_ratio),
+            float(st.pos_vert_test_ratio), float(st.mag_test_ratio), 0.0, 0.0,
+            float(st.pos_horiz_accuracy_m), float(st.pos_vert_accuracy_m))
+
+    def _highres_imu(self, codec: Any, now: float) -> Any:
+        """The IMU, baro and mag as the autopilot reads them (true values on truth)."""
+        s = self.autopilot.sensors
+        if s is None:
+            st = self.truth.state()  # type: ignore[attr-defined]
+            acc, gyr = st.specific_force_frd_m_s2, st.rates_frd_rad_s
+            mag = (math.nan, math.nan, math.nan)
+            alt = -st.position_ned_m[2]
+        else:
+            k = 1.0 / s.tick_s
+            acc = (s.dvel_body[0] * k, s.dvel_body[1] * k, s.dvel_body[2] * k)
+            gyr = s.gyro
+            mag = s.last_mag_gauss or (math.nan, math.nan, math.nan)
+            alt = s.last_baro_alt_m if s.last_baro_alt_m is not None else math.nan
+        alt_amsl = self.commander.origin.alt_m + alt
+        return codec.highres_imu_encode(_us(now), *acc, *gyr, *mag, _pressure_hpa(alt_amsl),
+                                        0.0, alt_amsl, 20.0, 0x1FFF)
+
+    def _scaled_pressure(self, codec: Any, now: float) -> Any:
+        s = self.autopilot.sensors
+        if s is None:
+            alt = -self.truth.read_position_velocity()[2]
+        elif s.last_baro_alt_m is None:
+            return None
+        else:
+            alt = s.last_baro_alt_m
+        return codec.scaled_pressure_encode(
+            _ms(now), _pressure_hpa(self.commander.origin.alt_m + alt), 0.0, 2000)
 
     def _home_position(self, codec: Any, now: float) -> Any:
         home = self.commander.home
@@ -988,7 +1119,22 @@ _BUILDERS: dict[str, Callable[[Endpoint, Any, float], Any]] = {
     "HOME_POSITION": Endpoint._home_position,
     "VFR_HUD": Endpoint._vfr_hud,
     "BATTERY_STATUS": Endpoint._battery_status,
+    "ESTIMATOR_STATUS": Endpoint._estimator_status,
+    "HIGHRES_IMU": Endpoint._highres_imu,
+    "SCALED_PRESSURE": Endpoint._scaled_pressure,
 }
+
+ESTIMATOR_FLAGS_OK = (
+    mavlink.ESTIMATOR_ATTITUDE | mavlink.ESTIMATOR_VELOCITY_HORIZ
+    | mavlink.ESTIMATOR_VELOCITY_VERT | mavlink.ESTIMATOR_POS_HORIZ_REL
+    | mavlink.ESTIMATOR_POS_HORIZ_ABS | mavlink.ESTIMATOR_POS_VERT_ABS
+    | mavlink.ESTIMATOR_PRED_POS_HORIZ_REL | mavlink.ESTIMATOR_PRED_POS_HORIZ_ABS)
+"""ESTIMATOR_STATUS flags of a healthy solution with GPS."""
+
+
+def _pressure_hpa(alt_amsl_m: float) -> float:
+    """ISA static pressure at an altitude above mean sea level, hPa."""
+    return STANDARD_PRESSURE_HPA * (1.0 - 2.25577e-5 * alt_amsl_m) ** 5.25588
 
 _INT_TYPES = (mavlink.MAV_PARAM_TYPE_INT32, mavlink.MAV_PARAM_TYPE_UINT32,
               mavlink.MAV_PARAM_TYPE_INT16, mavlink.MAV_PARAM_TYPE_UINT16,

@@ -119,6 +119,23 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
         "F450: thrust = (1-f) u + f u^2 fits the JSBSim E305/9450 static thrust over u in "
         "[0.2, 0.8] (probe: 3.7 N at 0.2, 19.4 N at 0.5, 40.5 N at 0.8, 55.5 N at 1.0 for four)",
     ),
+    # Navigation estimator [ekf2_params.c / module.yaml]; see estimator.py.
+    _f("EKF2_GPS_P_NOISE", 0.5, 0.01, 10.0, "m", "PX4: GPS position noise (floor; eph above)"),
+    _f("EKF2_GPS_V_NOISE", 0.3, 0.01, 5.0, "m/s", "PX4: GPS velocity noise"),
+    _f("EKF2_GPS_P_GATE", 5.0, 1.0, 10.0, "SD", "PX4: GPS position innovation gate"),
+    _f("EKF2_GPS_V_GATE", 5.0, 1.0, 10.0, "SD", "PX4: GPS velocity innovation gate"),
+    _f("EKF2_GPS_DELAY", 110.0, 0.0, 300.0, "ms", "PX4: GPS delay the estimator compensates"),
+    _f("EKF2_BARO_NOISE", 3.5, 0.01, 15.0, "m", "PX4: barometric height noise"),
+    _f("EKF2_BARO_GATE", 5.0, 1.0, 10.0, "SD", "PX4: barometric height innovation gate"),
+    _f("EKF2_ACC_NOISE", 0.35, 0.01, 1.0, "m/s^2", "PX4: accelerometer process noise"),
+    _f("EKF2_ACC_B_NOISE", 0.003, 0.0, 0.01, "m/s^3", "PX4: accelerometer bias process noise"),
+    _f("EKF2_GYR_NOISE", 0.015, 0.0001, 0.1, "rad/s", "PX4: gyro process noise"),
+    _f("EKF2_GYR_B_NOISE", 0.001, 0.0, 0.01, "rad/s^2", "PX4: gyro bias process noise"),
+    _f("EKF2_HEAD_NOISE", 0.3, 0.01, 1.0, "rad", "PX4: magnetic heading noise"),
+    _f("EKF2_HDG_GATE", 2.6, 1.0, 10.0, "SD", "PX4: heading innovation gate"),
+    _i("EKF2_HGT_REF", 0, 0, 1, "enum", "PX4 (v1.14 numbering): 0 baro, 1 GPS"),
+    _i("EKF2_NOAID_TOUT", 5000000, 500000, 10000000, "us",
+       "PX4: horizontal position stays valid this long without GPS fusion"),
     # Commander and failsafes [commander_params.c, navigator_params.c].
     _f("MIS_TAKEOFF_ALT", 2.5, 0.0, 200.0, "m", "PX4"),
     _f("COM_OF_LOSS_T", 1.0, 0.0, 60.0, "s", "PX4"),
@@ -137,6 +154,8 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
     _i("MAV_SYS_ID", 1, 1, 250, "-", "PX4"),
     _i("MAV_COMP_ID", 1, 1, 250, "-", "PX4"),
     _i("MAV_TYPE", 2, 0, 22, "enum", "PX4: 2 quadrotor"),
+    _i("SYS_FAILURE_EN", 0, 0, 1, "bool",
+       "PX4: 1 lets MAV_CMD_INJECT_FAILURE act (else it is answered DENIED)"),
     _i("SYS_AUTOSTART", 4001, 0, 9999999, "-", "PX4: generic quad X airframe id"),
 )
 

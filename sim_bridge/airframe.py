@@ -33,9 +33,10 @@ import os
 import shutil
 import sys
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
+from typing import Any
 
 import jsbsim
 
@@ -268,7 +269,12 @@ class F450Airframe:
                 raise RuntimeError(f"jsbsim F450 model has no property {path!r}")
             return found
 
-        self._esc = [node(p).set_double_value for p in ESC_PROPERTIES]
+        self._esc_nodes = [node(p) for p in ESC_PROPERTIES]
+        self._esc: list[Callable[[float], Any]] = [n.set_double_value for n in self._esc_nodes]
+        self.failed_motors: set[int] = set()
+        """Motors that produce nothing whatever their ESC command (``fail_motor``)."""
+        self.rebind = False
+        """Set when the ESC writers changed: a compiled loop bound to the old ones rebinds."""
         self._get_p = node("velocities/p-rad_sec").get_double_value
         self._get_q = node("velocities/q-rad_sec").get_double_value
         self._get_r = node("velocities/r-rad_sec").get_double_value
@@ -327,6 +333,25 @@ class F450Airframe:
         self._run()
         self.steps += 1
         self.time_s = self.steps * self.dt
+
+    def fail_motor(self, index: int, failed: bool = True) -> None:
+        """Stop motor ``index`` (0-3, the module docstring's order): its ESC input then stays
+        at 0 whatever is commanded (a failed ESC or motor); ``failed=False`` repairs it."""
+        if index not in range(4):
+            raise ValueError(f"motor index {index} outside 0-3")
+        node = self._esc_nodes[index]
+        if failed:
+            self.failed_motors.add(index)
+            stop = node.set_double_value
+
+            def stopped(_u: float) -> bool:
+                return stop(0.0)  # type: ignore[no-any-return]
+
+            self._esc[index] = stopped
+        else:
+            self.failed_motors.discard(index)
+            self._esc[index] = node.set_double_value
+        self.rebind = True
 
     # -- fast readers for the control loops -------------------------------------------------
     def read_rates(self) -> Vec3:

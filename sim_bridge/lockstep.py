@@ -14,12 +14,16 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, replace
+from typing import Any
+
+import numpy as np
 
 from autopilot_emulator import compiled
 from autopilot_emulator.autopilot import Autopilot
 from autopilot_emulator.commander import VehicleEstimate
 from autopilot_emulator.params import Parameters
 from sim_bridge.airframe import AirframeConfig, F450Airframe
+from sim_bridge.sensors import SensorProfile, SensorSuite, sensor_profile
 
 
 @dataclass
@@ -76,9 +80,12 @@ class LockstepSim:
         params: dict[str, float] | None = None,
         sysid: int | None = None,
         airborne: bool = False,
+        sensors: str | SensorProfile | dict[str, Any] | None = None,
     ) -> Vehicle:
         """Add an F450 at the configured start: on its gear, or with ``airborne`` (and
-        ``start_alt_m`` > 0) already flying and holding position there."""
+        ``start_alt_m`` > 0) already flying and holding position there. ``sensors``: the
+        profile its autopilot flies on (``sim_bridge.sensors.sensor_profile``; default
+        ``ideal``, the truth), seeded from this simulation's seed and the sysid."""
         if self.steps:
             raise RuntimeError("vehicles must be added before the first step")
         cfg = replace(config or AirframeConfig(), physics_hz=self.physics_hz)
@@ -87,6 +94,10 @@ class LockstepSim:
         airframe = F450Airframe(cfg)
         ap = Autopilot(prm, self.physics_hz, self.position_hz, cfg.origin,
                        inner_loop=self.inner_loop)
+        profile = sensor_profile(sensors)
+        if not profile.truth:
+            seed = int(np.random.SeedSequence([self.seed, sysid, 0x5E4]).generate_state(1)[0])
+            ap.attach_sensors(SensorSuite(profile, ap.position_dt, seed))
         vehicle = Vehicle(sysid, airframe, ap)
         self._fast = None  # advance() binds the vehicles anew
         if airborne:
@@ -108,7 +119,11 @@ class LockstepSim:
 
     def _bind(self) -> bool:
         """Whether ``advance`` can run frames in C: every autopilot on the compiled loop."""
+        if self._fast is not None and any(v.airframe.rebind for v in self.vehicles):
+            self._fast = None  # a motor failed: bind the new ESC writers
         if self._fast is None:
+            for v in self.vehicles:
+                v.airframe.rebind = False
             loops = [v.autopilot._c for v in self.vehicles]
             self._fast = bool(loops) and all(c is not None for c in loops)
             if self._fast:

@@ -1,0 +1,326 @@
+"""The navigation estimator: what the autopilot knows of its own state, from its sensors.
+
+An EKF2-like filter in two parts, run at the position-loop tick:
+
+- **Prediction** at every tick (50 Hz): the IMU's delta velocity, less the estimated
+  accelerometer bias, rotated to NED by the attitude estimate and with gravity added,
+  integrates the nominal position and velocity (EKF2's output-predictor role). The heading
+  integrates the gyro's yaw rate less its estimated bias.
+- **Fusion** at ``FUSION_HZ`` (10 Hz): a filterpy ``KalmanFilter`` over nine states (NED
+  position, NED velocity, accelerometer bias in body axes) propagates its covariance over the
+  interval with the Jacobian at the current attitude (an extended filter: F changes with the
+  attitude) and EKF2's process noises, then fuses the GPS horizontal position and 3D velocity
+  that arrived since the last fusion, the mean barometric height, and (with EKF2_HGT_REF = 1)
+  the GPS height. A delayed GPS sample is compared with the nominal state of its time of
+  validity (kept in a ring of past states, EKF2_GPS_DELAY behind) and its correction applied
+  now. Each measurement group passes an innovation gate first (test ratio =
+  innovation^2 / (gate^2 * innovation variance), EKF2's definition; > 1 rejects the group).
+  The heading has its own two-state filter (yaw, gyro z bias) fed by the tilt-compensated
+  magnetometer heading.
+
+Roll, pitch and the body rates are taken from the vehicle as they are (``truth`` there): the
+attitude loop and the rate loop fly on the true attitude; only the heading is estimated.
+
+Parameters come under EKF2's names from ``params.py``. ``ESTIMATOR_STATUS`` figures
+(test ratios, accuracies, flags) are kept in ``status``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+from filterpy.kalman import KalmanFilter
+
+from autopilot_emulator.params import Parameters
+
+GRAVITY_M_S2 = 9.80665
+FUSION_HZ = 10.0
+"""Rate of the covariance prediction and measurement fusion, Hz. EKF2 predicts its covariance
+at 100 Hz (EKF2_PREDICT_US); the nominal state here integrates every IMU sample at the
+position-loop rate, and the covariance is propagated over the fusion interval at once (exact
+for this linear motion model with the attitude held over the interval)."""
+INIT_POS_SIGMA_M = 3.0
+INIT_VEL_SIGMA_M_S = 0.5
+INIT_ACC_BIAS_SIGMA_M_S2 = 0.2
+INIT_YAW_SIGMA_RAD = 0.5
+INIT_GYRO_BIAS_SIGMA_RAD_S = 0.01
+ACC_BIAS_LIMIT_M_S2 = 0.4
+"""Estimated accelerometer bias clamp per axis (EKF2_ABL_LIM default)."""
+
+
+@dataclass
+class EstimatorStatus:
+    """What ESTIMATOR_STATUS reports, plus the counters tests and telemetry read."""
+
+    vel_test_ratio: float = 0.0
+    pos_horiz_test_ratio: float = 0.0
+    pos_vert_test_ratio: float = 0.0
+    mag_test_ratio: float = 0.0
+    pos_horiz_accuracy_m: float = 0.0
+    pos_vert_accuracy_m: float = 0.0
+    gps_fused: int = 0
+    gps_rejected: int = 0
+    baro_fused: int = 0
+    baro_rejected: int = 0
+    mag_fused: int = 0
+    mag_rejected: int = 0
+    last_gps_fusion_s: float = -math.inf
+    last_height_fusion_s: float = -math.inf
+    horizontal_valid: bool = False
+    vertical_valid: bool = False
+
+
+class NavigationEstimator:
+    """Position, velocity and heading of one vehicle from its ``SensorSuite`` readings."""
+
+    def __init__(self, params: Parameters, tick_s: float) -> None:
+        self.params = params
+        self.tick_s = tick_s
+        self._fuse_every = max(1, int(round(1.0 / (FUSION_HZ * tick_s))))
+        self.kf = KalmanFilter(dim_x=9, dim_z=7)
+        self.pos = [0.0, 0.0, 0.0]
+        self.vel = [0.0, 0.0, 0.0]
+        self.acc_bias = [0.0, 0.0, 0.0]
+        self.yaw = 0.0
+        self.gyro_bias_z = 0.0
+        self._pyaw = [INIT_YAW_SIGMA_RAD ** 2, 0.0, INIT_GYRO_BIAS_SIGMA_RAD_S ** 2]
+        self.initialised = False
+        self.status = EstimatorStatus()
+        self._ticks = 0
+        self._since_fusion = 0
+        self._history: deque[tuple[float, float, float, float, float, float]] = deque()
+        self._gps: tuple[float, tuple[float, ...]] | None = None
+        self._baro_sum = 0.0
+        self._baro_n = 0
+        self._mag: tuple[float, float, float] | None = None
+        self._eye9 = np.eye(9)
+
+    # -- the tick -----------------------------------------------------------------------------
+    def step(self, now: float, sensors: object, roll: float, pitch: float) -> None:
+        """One position-loop tick: take the sensors' readings of this tick (a ``SensorSuite``
+        after its ``sample``), integrate, and fuse when due. ``roll``/``pitch``: the attitude
+        the vehicle flies on."""
+        s = sensors
+        gps = s.gps  # type: ignore[attr-defined]
+        baro = s.baro_alt_m  # type: ignore[attr-defined]
+        mag = s.mag_body_gauss  # type: ignore[attr-defined]
+        if not self.initialised:
+            if gps is None or baro is None or mag is None:
+                return
+            self._initialise(now, gps, baro, mag, roll, pitch)
+        dt = self.tick_s
+        cr, sr = math.cos(roll), math.sin(roll)
+        cp, sp = math.cos(pitch), math.sin(pitch)
+        # Heading: integrate the gyro's yaw rate (Euler kinematics), less its bias estimate.
+        gx, gy, gz = s.gyro  # type: ignore[attr-defined]
+        yaw_rate = (gy * sr + (gz - self.gyro_bias_z) * cr) / cp
+        yaw = self.yaw + yaw_rate * dt
+        self.yaw = math.atan2(math.sin(yaw), math.cos(yaw))
+        py = self._pyaw
+        q_gyr = self.params["EKF2_GYR_NOISE"] ** 2 * dt * dt
+        py[0] += 2.0 * (-dt) * py[1] + dt * dt * py[2] + q_gyr
+        py[1] += -dt * py[2]
+        py[2] += (self.params["EKF2_GYR_B_NOISE"] * dt) ** 2
+        # Position and velocity: integrate the bias-corrected delta velocity in NED.
+        cy, sy = math.cos(self.yaw), math.sin(self.yaw)
+        b = self.acc_bias
+        dx, dy, dz = s.dvel_body  # type: ignore[attr-defined]
+        dx -= b[0] * dt
+        dy -= b[1] * dt
+        dz -= b[2] * dt
+        dvn = cp * cy * dx + (sr * sp * cy - cr * sy) * dy + (cr * sp * cy + sr * sy) * dz
+        dve = cp * sy * dx + (sr * sp * sy + cr * cy) * dy + (cr * sp * sy - sr * cy) * dz
+        dvd = -sp * dx + sr * cp * dy + cr * cp * dz + GRAVITY_M_S2 * dt
+        p, v = self.pos, self.vel
+        p[0] += (v[0] + 0.5 * dvn) * dt
+        p[1] += (v[1] + 0.5 * dve) * dt
+        p[2] += (v[2] + 0.5 * dvd) * dt
+        v[0] += dvn
+        v[1] += dve
+        v[2] += dvd
+        hist = self._history
+        hist.append((p[0], p[1], p[2], v[0], v[1], v[2]))
+        keep = int(round(self.params["EKF2_GPS_DELAY"] * 1e-3 / dt)) + 1
+        while len(hist) > keep:
+            hist.popleft()
+        # Measurements wait for the fusion step.
+        if gps is not None:
+            self._gps = (s.gps_time_s, gps)  # type: ignore[attr-defined]
+        if baro is not None:
+            self._baro_sum += baro
+            self._baro_n += 1
+        if mag is not None:
+            self._mag = mag
+        self._ticks += 1
+        self._since_fusion += 1
+        if self._since_fusion >= self._fuse_every:
+            self._fuse(now, roll, pitch)
+        st = self.status
+        noaid = self.params["EKF2_NOAID_TOUT"] * 1e-6
+        st.horizontal_valid = now - st.last_gps_fusion_s <= noaid
+        st.vertical_valid = now - st.last_height_fusion_s <= noaid
+
+    def _initialise(self, now: float, gps: tuple[float, ...], baro: float,
+                    mag: tuple[float, float, float], roll: float, pitch: float) -> None:
+        self.pos = [gps[0], gps[1], -baro if self.params["EKF2_HGT_REF"] == 0 else gps[2]]
+        self.vel = [gps[3], gps[4], gps[5]]
+        self.acc_bias = [0.0, 0.0, 0.0]
+        self.yaw = _mag_heading(mag, roll, pitch)
+        kf = self.kf
+        kf.x = np.array(self.pos + self.vel + self.acc_bias, dtype=float)
+        kf.P = np.diag([INIT_POS_SIGMA_M ** 2] * 3 + [INIT_VEL_SIGMA_M_S ** 2] * 3
+                       + [INIT_ACC_BIAS_SIGMA_M_S2 ** 2] * 3)
+        self.initialised = True
+        self.status.last_gps_fusion_s = now
+        self.status.last_height_fusion_s = now
+        self._history.clear()
+
+    # -- fusion -------------------------------------------------------------------------------
+    def _fuse(self, now: float, roll: float, pitch: float) -> None:
+        prm = self.params
+        T = self._since_fusion * self.tick_s
+        self._since_fusion = 0
+        kf = self.kf
+        # Covariance prediction over T with the attitude of now: p' = v, v' = R (f - b).
+        cr, sr = math.cos(roll), math.sin(roll)
+        cp, sp = math.cos(pitch), math.sin(pitch)
+        cy, sy = math.cos(self.yaw), math.sin(self.yaw)
+        rot = np.array([[cp * cy, sr * sp * cy - cr * sy, cr * sp * cy + sr * sy],
+                        [cp * sy, sr * sp * sy + cr * cy, cr * sp * sy - sr * cy],
+                        [-sp, sr * cp, cr * cp]])
+        F = self._eye9.copy()
+        F[0:3, 3:6] = np.eye(3) * T
+        F[0:3, 6:9] = -0.5 * T * T * rot
+        F[3:6, 6:9] = -T * rot
+        qc = prm["EKF2_ACC_NOISE"] ** 2 * self.tick_s  # velocity variance per second
+        Q = np.zeros((9, 9))
+        i3 = np.eye(3)
+        Q[0:3, 0:3] = qc * T ** 3 / 3.0 * i3
+        Q[0:3, 3:6] = Q[3:6, 0:3] = qc * T * T / 2.0 * i3
+        Q[3:6, 3:6] = qc * T * i3
+        Q[6:9, 6:9] = prm["EKF2_ACC_B_NOISE"] ** 2 * T * i3
+        kf.F = F
+        kf.Q = Q
+        kf.predict()
+        # The nominal state (integrated from every IMU sample) is the prior mean.
+        kf.x = np.array(self.pos + self.vel + self.acc_bias, dtype=float)
+        P = kf.P
+        rows: list[int] = []
+        innov: list[float] = []
+        var: list[float] = []
+        st = self.status
+        gate_p, gate_v = prm["EKF2_GPS_P_GATE"], prm["EKF2_GPS_V_GATE"]
+        gps = self._gps
+        self._gps = None
+        use_gps_hgt = prm["EKF2_HGT_REF"] == 1
+        if gps is not None:
+            past = self._history[0]  # the nominal state EKF2_GPS_DELAY ago
+            _, g = gps
+            p_noise = prm["EKF2_GPS_P_NOISE"]
+            v_noise = prm["EKF2_GPS_V_NOISE"]
+            yv = [g[3] - past[3], g[4] - past[4], g[5] - past[5]]
+            rv = [v_noise ** 2, v_noise ** 2, (1.5 * v_noise) ** 2]
+            sv = [P[3 + i, 3 + i] + rv[i] for i in range(3)]
+            st.vel_test_ratio = max(yv[i] ** 2 / (gate_v ** 2 * sv[i]) for i in range(3))
+            yp = [g[0] - past[0], g[1] - past[1]]
+            sph = [P[i, i] + p_noise ** 2 for i in range(2)]
+            st.pos_horiz_test_ratio = max(yp[i] ** 2 / (gate_p ** 2 * sph[i]) for i in range(2))
+            if st.vel_test_ratio <= 1.0 and st.pos_horiz_test_ratio <= 1.0:
+                rows += [0, 1, 3, 4, 5]
+                innov += yp + yv
+                var += [p_noise ** 2, p_noise ** 2] + rv
+                if use_gps_hgt:
+                    yz = g[2] - past[2]
+                    rz = (1.5 * p_noise) ** 2
+                    st.pos_vert_test_ratio = yz * yz / (gate_p ** 2 * (P[2, 2] + rz))
+                    if st.pos_vert_test_ratio <= 1.0:
+                        rows.append(2)
+                        innov.append(yz)
+                        var.append(rz)
+                        st.last_height_fusion_s = now
+                st.gps_fused += 1
+                st.last_gps_fusion_s = now
+            else:
+                st.gps_rejected += 1
+        if self._baro_n and not use_gps_hgt:
+            alt = self._baro_sum / self._baro_n
+            self._baro_sum, self._baro_n = 0.0, 0
+            rb = prm["EKF2_BARO_NOISE"] ** 2
+            yz = -alt - self.pos[2]
+            st.pos_vert_test_ratio = yz * yz / (prm["EKF2_BARO_GATE"] ** 2 * (P[2, 2] + rb))
+            if st.pos_vert_test_ratio <= 1.0:
+                rows.append(2)
+                innov.append(yz)
+                var.append(rb)
+                st.baro_fused += 1
+                st.last_height_fusion_s = now
+            else:
+                st.baro_rejected += 1
+        self._baro_sum, self._baro_n = 0.0, 0
+        if rows:
+            H = np.zeros((len(rows), 9))
+            H[np.arange(len(rows)), rows] = 1.0
+            z = kf.x[rows] + np.array(innov)
+            kf.update(z, np.diag(var), H)
+            x = kf.x
+            lim = ACC_BIAS_LIMIT_M_S2
+            self.pos = [float(x[0]), float(x[1]), float(x[2])]
+            self.vel = [float(x[3]), float(x[4]), float(x[5])]
+            self.acc_bias = [min(lim, max(-lim, float(x[6 + i]))) for i in range(3)]
+            if self._history:
+                self._shift_history(x)
+        st.pos_horiz_accuracy_m = math.sqrt(max(0.0, P[0, 0] + P[1, 1]))
+        st.pos_vert_accuracy_m = math.sqrt(max(0.0, P[2, 2]))
+        self._fuse_heading(roll, pitch)
+
+    def _shift_history(self, x: np.ndarray) -> None:
+        """After a correction, shift every kept past state by the correction made now, so the
+        next delayed innovation is not counted twice."""
+        last = self._history[-1]
+        dp = [float(x[i]) - last[i] for i in range(6)]
+        self._history = deque((h[0] + dp[0], h[1] + dp[1], h[2] + dp[2], h[3] + dp[3],
+                               h[4] + dp[4], h[5] + dp[5]) for h in self._history)
+
+    def _fuse_heading(self, roll: float, pitch: float) -> None:
+        mag = self._mag
+        self._mag = None
+        if mag is None:
+            return
+        prm = self.params
+        st = self.status
+        y = _mag_heading(mag, roll, pitch) - self.yaw
+        y = math.atan2(math.sin(y), math.cos(y))
+        py = self._pyaw
+        r = prm["EKF2_HEAD_NOISE"] ** 2
+        s = py[0] + r
+        st.mag_test_ratio = y * y / (prm["EKF2_HDG_GATE"] ** 2 * s)
+        if st.mag_test_ratio > 1.0:
+            st.mag_rejected += 1
+            return
+        k0, k1 = py[0] / s, py[1] / s
+        yaw = self.yaw + k0 * y
+        self.yaw = math.atan2(math.sin(yaw), math.cos(yaw))
+        self.gyro_bias_z += k1 * y
+        p00, p01, p11 = py
+        py[0] = (1.0 - k0) * p00
+        py[1] = (1.0 - k0) * p01
+        py[2] = p11 - k1 * p01
+        st.mag_fused += 1
+
+    # -- what the autopilot reads -------------------------------------------------------------
+    def position_velocity(self) -> tuple[float, float, float, float, float, float]:
+        p, v = self.pos, self.vel
+        return p[0], p[1], p[2], v[0], v[1], v[2]
+
+
+def _mag_heading(mag: tuple[float, float, float], roll: float, pitch: float) -> float:
+    """Heading from the body-axes field, tilt-compensated with roll and pitch (declination 0)."""
+    mx, my, mz = mag
+    cr, sr = math.cos(roll), math.sin(roll)
+    cp, sp = math.cos(pitch), math.sin(pitch)
+    xh = mx * cp + my * sr * sp + mz * cr * sp
+    yh = my * cr - mz * sr
+    return math.atan2(-yh, xh)
