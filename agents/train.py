@@ -56,7 +56,7 @@ from agents.networks import NetworkConfig, observation_shapes
 from agents.replay import ReplayConfig, Transitions, make_replay
 from agents.transfer import TransferConfig, load_filtered_replay, load_weights
 
-EnvFactory = Callable[[str], gym.Env]
+EnvFactory = Callable[..., gym.Env]
 METRICS_HEADER = (
     "episode", "step", "return", "steps", "outcome", "crash_category", "epsilon", "wall_time_s"
 )
@@ -705,6 +705,9 @@ def build_evaluate_parser() -> argparse.ArgumentParser:
     p.add_argument("--which", choices=("best", "last"), default="best",
                    help="checkpoint of a run folder")
     p.add_argument("--max-steps", type=int, default=None, help="cut episodes after this many")
+    p.add_argument("--sensors", default=None,
+                   help="fly the agent's drone on this sensor profile (ideal, sih, gps, rtk; "
+                   "default: the scenario's)")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON line")
     return p
 
@@ -722,7 +725,7 @@ def main_evaluate(argv: Sequence[str] | None, make_env: EnvFactory) -> int:
     if not scenario:
         print(f"{path}: no scenario recorded; pass --scenario", file=sys.stderr)
         return 2
-    env = make_env(scenario)
+    env = make_env(scenario, **({} if args.sensors is None else {"sensors": args.sensors}))
     try:
         agent, _ = load_agent(path, env.observation_space, env.action_space)
         seed = args.seed if args.seed is not None else int(saved.get("eval_seed", 1_000_000))
@@ -730,7 +733,9 @@ def main_evaluate(argv: Sequence[str] | None, make_env: EnvFactory) -> int:
         result = evaluate(agent, env, args.episodes, seed, outcomes, args.max_steps)
     finally:
         env.close()
-    result = {"checkpoint": str(path), "scenario": scenario, **result}
+    result = {"checkpoint": str(path), "scenario": scenario,
+              "sensors": env.unwrapped.scenario.sensors.name,  # type: ignore[attr-defined]
+              **result}
     if not args.json:
         t = result["time_to_catch_s"]
         print(

@@ -6,7 +6,7 @@ An EKF2-like filter in two parts, run at the position-loop tick:
   accelerometer bias, rotated to NED by the attitude estimate and with gravity added,
   integrates the nominal position and velocity (EKF2's output-predictor role). The heading
   integrates the gyro's yaw rate less its estimated bias.
-- **Fusion** at ``FUSION_HZ`` (10 Hz): a filterpy ``KalmanFilter`` over nine states (NED
+- **Fusion** at each GPS sample (at least ``FUSION_HZ``): a filterpy ``KalmanFilter`` over nine states (NED
   position, NED velocity, accelerometer bias in body axes) propagates its covariance over the
   interval with the Jacobian at the current attitude (an extended filter: F changes with the
   attitude) and EKF2's process noises, then fuses the GPS horizontal position and 3D velocity
@@ -37,11 +37,12 @@ from filterpy.kalman import KalmanFilter
 from autopilot_emulator.params import Parameters
 
 GRAVITY_M_S2 = 9.80665
-FUSION_HZ = 10.0
-"""Rate of the covariance prediction and measurement fusion, Hz. EKF2 predicts its covariance
-at 100 Hz (EKF2_PREDICT_US); the nominal state here integrates every IMU sample at the
-position-loop rate, and the covariance is propagated over the fusion interval at once (exact
-for this linear motion model with the attitude held over the interval)."""
+FUSION_HZ = 5.0
+"""Slowest rate of the covariance prediction and measurement fusion, Hz: a fusion runs at each
+GPS sample (5-10 Hz), and without GPS at this rate for the barometer and the magnetometer.
+EKF2 predicts its covariance at 100 Hz (EKF2_PREDICT_US); here the nominal state integrates
+every IMU sample at the position-loop rate, and the covariance is propagated over the fusion
+interval at once (exact for this linear motion model with the attitude held over it)."""
 INIT_POS_SIGMA_M = 3.0
 INIT_VEL_SIGMA_M_S = 0.5
 INIT_ACC_BIAS_SIGMA_M_S2 = 0.2
@@ -96,7 +97,9 @@ class NavigationEstimator:
         self._baro_sum = 0.0
         self._baro_n = 0
         self._mag: tuple[float, float, float] | None = None
-        self._eye9 = np.eye(9)
+        self._pv = params.values
+        self._fq: dict[tuple[float, float, float], tuple[np.ndarray, np.ndarray]] = {}
+        self._h: dict[tuple[int, ...], np.ndarray] = {}
 
     # -- the tick -----------------------------------------------------------------------------
     def step(self, now: float, sensors: object, roll: float, pitch: float) -> None:
@@ -120,10 +123,11 @@ class NavigationEstimator:
         yaw = self.yaw + yaw_rate * dt
         self.yaw = math.atan2(math.sin(yaw), math.cos(yaw))
         py = self._pyaw
-        q_gyr = self.params["EKF2_GYR_NOISE"] ** 2 * dt * dt
-        py[0] += 2.0 * (-dt) * py[1] + dt * dt * py[2] + q_gyr
+        prm = self._pv
+        q_gyr = prm["EKF2_GYR_NOISE"] ** 2 * dt * dt
+        py[0] += -2.0 * dt * py[1] + dt * dt * py[2] + q_gyr
         py[1] += -dt * py[2]
-        py[2] += (self.params["EKF2_GYR_B_NOISE"] * dt) ** 2
+        py[2] += (prm["EKF2_GYR_B_NOISE"] * dt) ** 2
         # Position and velocity: integrate the bias-corrected delta velocity in NED.
         cy, sy = math.cos(self.yaw), math.sin(self.yaw)
         b = self.acc_bias
@@ -143,7 +147,7 @@ class NavigationEstimator:
         v[2] += dvd
         hist = self._history
         hist.append((p[0], p[1], p[2], v[0], v[1], v[2]))
-        keep = int(round(self.params["EKF2_GPS_DELAY"] * 1e-3 / dt)) + 1
+        keep = int(prm["EKF2_GPS_DELAY"] * 1e-3 / dt + 0.5) + 1
         while len(hist) > keep:
             hist.popleft()
         # Measurements wait for the fusion step.
@@ -156,10 +160,10 @@ class NavigationEstimator:
             self._mag = mag
         self._ticks += 1
         self._since_fusion += 1
-        if self._since_fusion >= self._fuse_every:
+        if gps is not None or self._since_fusion >= self._fuse_every:
             self._fuse(now, roll, pitch)
         st = self.status
-        noaid = self.params["EKF2_NOAID_TOUT"] * 1e-6
+        noaid = prm["EKF2_NOAID_TOUT"] * 1e-6
         st.horizontal_valid = now - st.last_gps_fusion_s <= noaid
         st.vertical_valid = now - st.last_height_fusion_s <= noaid
 
@@ -180,7 +184,7 @@ class NavigationEstimator:
 
     # -- fusion -------------------------------------------------------------------------------
     def _fuse(self, now: float, roll: float, pitch: float) -> None:
-        prm = self.params
+        prm = self._pv
         T = self._since_fusion * self.tick_s
         self._since_fusion = 0
         kf = self.kf
@@ -188,54 +192,50 @@ class NavigationEstimator:
         cr, sr = math.cos(roll), math.sin(roll)
         cp, sp = math.cos(pitch), math.sin(pitch)
         cy, sy = math.cos(self.yaw), math.sin(self.yaw)
-        rot = np.array([[cp * cy, sr * sp * cy - cr * sy, cr * sp * cy + sr * sy],
-                        [cp * sy, sr * sp * sy + cr * cy, cr * sp * sy - sr * cy],
-                        [-sp, sr * cp, cr * cp]])
-        F = self._eye9.copy()
-        F[0:3, 3:6] = np.eye(3) * T
-        F[0:3, 6:9] = -0.5 * T * T * rot
+        rot = np.array(((cp * cy, sr * sp * cy - cr * sy, cr * sp * cy + sr * sy),
+                        (cp * sy, sr * sp * sy + cr * cy, cr * sp * sy - sr * cy),
+                        (-sp, sr * cp, cr * cp)))
+        F, Q = self._transition(T)
+        F[0:3, 6:9] = (-0.5 * T * T) * rot
         F[3:6, 6:9] = -T * rot
-        qc = prm["EKF2_ACC_NOISE"] ** 2 * self.tick_s  # velocity variance per second
-        Q = np.zeros((9, 9))
-        i3 = np.eye(3)
-        Q[0:3, 0:3] = qc * T ** 3 / 3.0 * i3
-        Q[0:3, 3:6] = Q[3:6, 0:3] = qc * T * T / 2.0 * i3
-        Q[3:6, 3:6] = qc * T * i3
-        Q[6:9, 6:9] = prm["EKF2_ACC_B_NOISE"] ** 2 * T * i3
         kf.F = F
         kf.Q = Q
         kf.predict()
         # The nominal state (integrated from every IMU sample) is the prior mean.
-        kf.x = np.array(self.pos + self.vel + self.acc_bias, dtype=float)
+        x = kf.x
+        x[0:3] = self.pos
+        x[3:6] = self.vel
+        x[6:9] = self.acc_bias
         P = kf.P
         rows: list[int] = []
         innov: list[float] = []
         var: list[float] = []
         st = self.status
-        gate_p, gate_v = prm["EKF2_GPS_P_GATE"], prm["EKF2_GPS_V_GATE"]
         gps = self._gps
         self._gps = None
         use_gps_hgt = prm["EKF2_HGT_REF"] == 1
         if gps is not None:
             past = self._history[0]  # the nominal state EKF2_GPS_DELAY ago
-            _, g = gps
-            p_noise = prm["EKF2_GPS_P_NOISE"]
-            v_noise = prm["EKF2_GPS_V_NOISE"]
-            yv = [g[3] - past[3], g[4] - past[4], g[5] - past[5]]
-            rv = [v_noise ** 2, v_noise ** 2, (1.5 * v_noise) ** 2]
-            sv = [P[3 + i, 3 + i] + rv[i] for i in range(3)]
-            st.vel_test_ratio = max(yv[i] ** 2 / (gate_v ** 2 * sv[i]) for i in range(3))
-            yp = [g[0] - past[0], g[1] - past[1]]
-            sph = [P[i, i] + p_noise ** 2 for i in range(2)]
-            st.pos_horiz_test_ratio = max(yp[i] ** 2 / (gate_p ** 2 * sph[i]) for i in range(2))
+            g = gps[1]
+            gate_p2 = prm["EKF2_GPS_P_GATE"] ** 2
+            gate_v2 = prm["EKF2_GPS_V_GATE"] ** 2
+            rp = prm["EKF2_GPS_P_NOISE"] ** 2
+            rvh = prm["EKF2_GPS_V_NOISE"] ** 2
+            rvv = 2.25 * rvh
+            yvn, yve, yvd = g[3] - past[3], g[4] - past[4], g[5] - past[5]
+            ypn, ype = g[0] - past[0], g[1] - past[1]
+            st.vel_test_ratio = max(yvn * yvn / (P[3, 3] + rvh), yve * yve / (P[4, 4] + rvh),
+                                    yvd * yvd / (P[5, 5] + rvv)) / gate_v2
+            st.pos_horiz_test_ratio = max(ypn * ypn / (P[0, 0] + rp),
+                                          ype * ype / (P[1, 1] + rp)) / gate_p2
             if st.vel_test_ratio <= 1.0 and st.pos_horiz_test_ratio <= 1.0:
                 rows += [0, 1, 3, 4, 5]
-                innov += yp + yv
-                var += [p_noise ** 2, p_noise ** 2] + rv
+                innov += [ypn, ype, yvn, yve, yvd]
+                var += [rp, rp, rvh, rvh, rvv]
                 if use_gps_hgt:
                     yz = g[2] - past[2]
-                    rz = (1.5 * p_noise) ** 2
-                    st.pos_vert_test_ratio = yz * yz / (gate_p ** 2 * (P[2, 2] + rz))
+                    rz = 2.25 * rp
+                    st.pos_vert_test_ratio = yz * yz / (gate_p2 * (P[2, 2] + rz))
                     if st.pos_vert_test_ratio <= 1.0:
                         rows.append(2)
                         innov.append(yz)
@@ -247,7 +247,6 @@ class NavigationEstimator:
                 st.gps_rejected += 1
         if self._baro_n and not use_gps_hgt:
             alt = self._baro_sum / self._baro_n
-            self._baro_sum, self._baro_n = 0.0, 0
             rb = prm["EKF2_BARO_NOISE"] ** 2
             yz = -alt - self.pos[2]
             st.pos_vert_test_ratio = yz * yz / (prm["EKF2_BARO_GATE"] ** 2 * (P[2, 2] + rb))
@@ -261,26 +260,53 @@ class NavigationEstimator:
                 st.baro_rejected += 1
         self._baro_sum, self._baro_n = 0.0, 0
         if rows:
-            H = np.zeros((len(rows), 9))
-            H[np.arange(len(rows)), rows] = 1.0
-            z = kf.x[rows] + np.array(innov)
+            H = self._selector(tuple(rows))
+            z = x[rows] + np.array(innov)
             kf.update(z, np.diag(var), H)
             x = kf.x
             lim = ACC_BIAS_LIMIT_M_S2
-            self.pos = [float(x[0]), float(x[1]), float(x[2])]
-            self.vel = [float(x[3]), float(x[4]), float(x[5])]
-            self.acc_bias = [min(lim, max(-lim, float(x[6 + i]))) for i in range(3)]
+            xs = x.tolist()
+            self.pos = xs[0:3]
+            self.vel = xs[3:6]
+            self.acc_bias = [min(lim, max(-lim, b)) for b in xs[6:9]]
             if self._history:
-                self._shift_history(x)
+                self._shift_history(xs)
         st.pos_horiz_accuracy_m = math.sqrt(max(0.0, P[0, 0] + P[1, 1]))
         st.pos_vert_accuracy_m = math.sqrt(max(0.0, P[2, 2]))
         self._fuse_heading(roll, pitch)
 
-    def _shift_history(self, x: np.ndarray) -> None:
+    def _transition(self, T: float) -> tuple[np.ndarray, np.ndarray]:
+        """F (its attitude columns to be filled) and Q over an interval T, kept per T and per
+        noise setting."""
+        prm = self._pv
+        key = (T, prm["EKF2_ACC_NOISE"], prm["EKF2_ACC_B_NOISE"])
+        cached = self._fq.get(key)
+        if cached is None:
+            F = np.eye(9)
+            F[0:3, 3:6] = np.eye(3) * T
+            qc = key[1] ** 2 * self.tick_s  # velocity variance per second
+            Q = np.zeros((9, 9))
+            i3 = np.eye(3)
+            Q[0:3, 0:3] = qc * T ** 3 / 3.0 * i3
+            Q[0:3, 3:6] = Q[3:6, 0:3] = qc * T * T / 2.0 * i3
+            Q[3:6, 3:6] = qc * T * i3
+            Q[6:9, 6:9] = key[2] ** 2 * T * i3
+            cached = self._fq[key] = (F, Q)
+        return cached
+
+    def _selector(self, rows: tuple[int, ...]) -> np.ndarray:
+        """The measurement matrix picking ``rows`` of the state (kept per row set)."""
+        H = self._h.get(rows)
+        if H is None:
+            H = self._h[rows] = np.zeros((len(rows), 9))
+            H[np.arange(len(rows)), list(rows)] = 1.0
+        return H
+
+    def _shift_history(self, x: list[float]) -> None:
         """After a correction, shift every kept past state by the correction made now, so the
         next delayed innovation is not counted twice."""
         last = self._history[-1]
-        dp = [float(x[i]) - last[i] for i in range(6)]
+        dp = [x[i] - last[i] for i in range(6)]
         self._history = deque((h[0] + dp[0], h[1] + dp[1], h[2] + dp[2], h[3] + dp[3],
                                h[4] + dp[4], h[5] + dp[5]) for h in self._history)
 
@@ -289,7 +315,7 @@ class NavigationEstimator:
         self._mag = None
         if mag is None:
             return
-        prm = self.params
+        prm = self._pv
         st = self.status
         y = _mag_heading(mag, roll, pitch) - self.yaw
         y = math.atan2(math.sin(y), math.cos(y))

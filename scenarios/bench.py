@@ -26,13 +26,15 @@ import numpy as np
 
 from sim_bridge.airframe import AirframeConfig, F450Airframe
 
-BENCH_ENVS = {
+BENCH_ENVS: dict[str, tuple[str, str] | tuple[str, str, str]] = {
     "Navigation": ("counterdrone/Navigation-v0", "thesis/ch4-nav-1drones"),
     "Counter2D": ("counterdrone/Counter2D-v0", "thesis/ch5-case2.1"),
     "Counter3D": ("counterdrone/Counter3D-v0", "thesis/ch6-model1"),
     # Chapter VI Models 2-9 as the thesis ran them: the trained detector on the RGB frame
     # every step (the same env with the ground-truth box: thesis/ch6-model3).
     "Counter3D+detector": ("counterdrone/Counter3D-v0", "thesis/ch6-model3-detector"),
+    # The learner on the consumer-GPS sensors and the estimator (traffic stays on truth).
+    "Counter3D+sensors": ("counterdrone/Counter3D-v0", "thesis/ch6-model1", "gps"),
 }
 
 PARTS = {
@@ -51,10 +53,11 @@ PARTS = {
 }
 
 
-def _make(env_id: str, scenario: str) -> gym.Env:  # type: ignore[type-arg]
+def _make(env_id: str, scenario: str, sensors: str | None = None
+          ) -> gym.Env:  # type: ignore[type-arg]
     import sim_bridge.envs  # noqa: F401 - registers the ids
 
-    return gym.make(env_id, scenario=scenario)
+    return gym.make(env_id, scenario=scenario, sensors=sensors)
 
 
 def _run(env: gym.Env, steps: int, seed: int) -> int:  # type: ignore[type-arg]
@@ -118,8 +121,9 @@ def _breakdown(env: gym.Env, steps: int) -> dict[str, float]:  # type: ignore[ty
     return {k: v / total for k, v in totals.items()}
 
 
-def _vector_steps_per_s(env_id: str, scenario: str, steps: int) -> float:
-    vec = gym.vector.AsyncVectorEnv([lambda: _make(env_id, scenario)] * 2,
+def _vector_steps_per_s(env_id: str, scenario: str, steps: int, sensors: str | None = None
+                        ) -> float:
+    vec = gym.vector.AsyncVectorEnv([lambda: _make(env_id, scenario, sensors)] * 2,
                                     autoreset_mode=gym.vector.AutoresetMode.NEXT_STEP)
     try:
         vec.reset(seed=7)
@@ -164,10 +168,12 @@ def bench(steps: int = 30, vector_steps: int = 20, only: list[str] | None = None
     with one_core() as cpus:
         out["single_process_cpus"] = cpus
         out["per_frame"] = _inner_loop_cost()
-    for name, (env_id, scenario) in BENCH_ENVS.items():
+    for name, row in BENCH_ENVS.items():
         if only and name not in only:
             continue
-        env = _make(env_id, scenario)
+        env_id, scenario = row[0], row[1]
+        sensors = row[2] if len(row) > 2 else None  # type: ignore[misc]
+        env = _make(env_id, scenario, sensors)
         unwrapped: Any = env.unwrapped
         with one_core():
             _run(env, 3, 0)  # warm-up
@@ -181,6 +187,7 @@ def bench(steps: int = 30, vector_steps: int = 20, only: list[str] | None = None
         out["envs"][name] = {
             "env_id": env_id,
             "scenario": scenario,
+            "sensors": unwrapped.scenario.sensors.name,
             "drones": drones,
             "renderer": unwrapped.ss.camera.renderer,
             "env_steps_per_s": sps,
@@ -188,7 +195,12 @@ def bench(steps: int = 30, vector_steps: int = 20, only: list[str] | None = None
             "fdm_only_steps_per_s": fdm,
             "ratio_to_fdm_only": sps / fdm,
             "breakdown": breakdown,
-            "vector_2proc_steps_per_s": _vector_steps_per_s(env_id, scenario, vector_steps),
+            "vector_2proc_steps_per_s": _vector_steps_per_s(env_id, scenario, vector_steps,
+                                                            sensors),
         }
         env.close()
+    envs = out["envs"]
+    if "Counter3D" in envs and "Counter3D+sensors" in envs:
+        envs["Counter3D+sensors"]["ratio_to_Counter3D"] = (
+            envs["Counter3D+sensors"]["env_steps_per_s"] / envs["Counter3D"]["env_steps_per_s"])
     return out

@@ -190,7 +190,8 @@ def _cmd_baseline(args: argparse.Namespace) -> int:
 
     scenario = resolve(args.scenario)
     kind = scenario.extra.get("env", {}).get("kind", "counter3d")
-    env: Any = gym.make(sim_bridge.envs.KIND_TO_ID[kind], scenario=scenario).unwrapped
+    env: Any = gym.make(sim_bridge.envs.KIND_TO_ID[kind], scenario=scenario,
+                        sensors=args.sensors).unwrapped
     if env.scenario.drones == () or env.scenario.drones[0].role != "target":
         raise SystemExit(f"scenario {scenario.name!r} has no target drone to pursue")
     pilot = PILOTS[args.pilot](speed_m_s=args.speed)
@@ -454,6 +455,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=int, default=20)
     p.add_argument("--speed", type=float, default=3.0, help="pursuit speed, m/s (default 3)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--sensors", default=None,
+                   help="the pursuer's sensor profile (ideal, sih, gps, rtk; default: the "
+                   "scenario's)")
     p.add_argument("--json", action="store_true", help="print one JSON object as last line")
     p.set_defaults(func=_cmd_baseline)
 
@@ -461,7 +465,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int, default=30, help="env steps per measurement")
     p.add_argument("--vector-steps", type=int, default=20, help="steps of the 2-process test")
     p.add_argument("--env", action="append",
-                   choices=["Navigation", "Counter2D", "Counter3D", "Counter3D+detector"],
+                   choices=["Navigation", "Counter2D", "Counter3D", "Counter3D+detector",
+                            "Counter3D+sensors"],
                    help="only these environments (repeatable)")
     p.add_argument("--json", action="store_true", help="print one JSON object as last line")
     p.set_defaults(func=_cmd_bench)

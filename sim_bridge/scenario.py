@@ -17,6 +17,12 @@ Schema (all positions NED metres; ``start`` = [north, east, altitude above groun
     [camera]             width, height, hfov_deg, max_range_m, pitch_deg
     [wind]               north_m_s, east_m_s, down_m_s, turbulence_severity (0-7)
     [learner]            start, yaw_deg
+    [sensors]            profile ("ideal" | "sih" | "gps" | "rtk"), and any field of
+                         sim_bridge.sensors.SensorProfile to override (the learner's sensors;
+                         traffic flies on truth)
+    [[fault]]            at_s, unit ("gps" | "baro" | "mag" | "accel" | "gyro" | "motor"),
+                         type (PX4 FAILURE_TYPE name: "off", "stuck", "garbage", ...),
+                         instance (motors 1-4, 0 all): injected into the learner at at_s
     [[drone]]            role ("target" | "random" | "obstacle"), start, yaw_deg,
                          behaviour ("hover" | "random_walk" | "constant_altitude" | "path"),
                          region = [[x0, x1], [y0, y1]], step_m, speed_m_s, heading_deg,
@@ -32,6 +38,7 @@ from pathlib import Path
 from typing import Any
 
 from sim_bridge.camera import CameraConfig
+from sim_bridge.sensors import FAULT_TYPES, FAULT_UNITS, SensorProfile, sensor_profile
 from sim_bridge.world import (
     COLLIDABLE,
     DRONE_RADIUS_M,
@@ -89,6 +96,20 @@ class Wind:
 
 
 @dataclass(frozen=True)
+class FaultSpec:
+    """A fault injected into the learner during an episode (``sim_bridge.faults``)."""
+
+    at_s: float = 0.0
+    """Simulated time of the injection, s from the episode start."""
+    unit: str = "gps"
+    """gps, baro, mag, accel, gyro or motor."""
+    type: str = "off"
+    """PX4's FAILURE_TYPE name (ok clears an earlier fault)."""
+    instance: int = 0
+    """Motor 1-4 (0: all motors); sensors 0."""
+
+
+@dataclass(frozen=True)
 class Scenario:
     """A complete scenario."""
 
@@ -103,6 +124,10 @@ class Scenario:
     learner: DroneSpec = DroneSpec()
     drones: tuple[DroneSpec, ...] = ()
     wind: Wind = Wind()
+    sensors: SensorProfile = sensor_profile("ideal")
+    """The learner's sensors (``ideal``: it flies on truth, as the thesis' AirSim did)."""
+    faults: tuple[FaultSpec, ...] = ()
+    """Faults injected into the learner, in time order."""
     source: str = "<builtin>"
     extra: dict[str, Any] = field(default_factory=dict)
     """Tables this module does not interpret: ``env`` (environment settings) and ``train``
@@ -121,7 +146,7 @@ HOVER = Scenario(name="hover", description="One F450 on the ground at the origin
 
 # -- loading -------------------------------------------------------------------------------
 TOP_KEYS = {"name", "description", "seed", "catch_radius_m", "geofence", "neighbourhood", "box",
-            "camera", "learner", "drone", "env", "train", "wind"}
+            "camera", "learner", "drone", "env", "train", "wind", "sensors", "fault"}
 
 
 def load_scenario(path: str | Path) -> Scenario:
@@ -180,9 +205,34 @@ def parse_scenario(data: dict[str, Any], src: str) -> Scenario:
     learner = _drone(data.get("learner", {}), src, "learner", learner=True)
     drones = tuple(_drone(d, src, f"drone[{i}]")
                    for i, d in enumerate(_list_of_tables(data, "drone", src)))
+    sensors_table = data.get("sensors", {})
+    if not isinstance(sensors_table, dict):
+        raise ScenarioError(f"{src}: key 'sensors': expected a table")
+    try:
+        sensors = sensor_profile(sensors_table)
+    except (ValueError, TypeError) as exc:
+        where, _, why = str(exc).partition(": ")
+        raise ScenarioError(f"{src}: key '{where}': {why}") from None
+    faults = []
+    for i, f in enumerate(_list_of_tables(data, "fault", src)):
+        fault = _dataclass_from(FaultSpec, f, src, f"fault[{i}]")
+        if fault.unit not in (*FAULT_UNITS, "motor"):
+            raise ScenarioError(f"{src}: key 'fault[{i}].unit': {fault.unit!r} is not one of "
+                                f"{[*FAULT_UNITS, 'motor']}")
+        if fault.type not in FAULT_TYPES:
+            raise ScenarioError(f"{src}: key 'fault[{i}].type': {fault.type!r} is not one of "
+                                f"{list(FAULT_TYPES)}")
+        if fault.at_s < 0:
+            raise ScenarioError(f"{src}: key 'fault[{i}].at_s': must be >= 0")
+        if fault.unit != "motor" and sensors.truth:
+            raise ScenarioError(f"{src}: key 'fault[{i}].unit': a {fault.unit} fault needs a "
+                                "[sensors] profile other than ideal")
+        faults.append(fault)
+    faults.sort(key=lambda f: f.at_s)
     return Scenario(name=name, description=desc, seed=seed, catch_radius_m=catch,
                     geofence=fence, layout=layout, boxes=tuple(boxes), camera=camera,
-                    learner=learner, drones=drones, wind=wind, source=src,
+                    learner=learner, drones=drones, wind=wind, sensors=sensors,
+                    faults=tuple(faults), source=src,
                     extra={"env": data.get("env", {}), "train": data.get("train", {})})
 
 

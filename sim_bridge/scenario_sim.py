@@ -11,9 +11,15 @@ import numpy as np
 from sim_bridge.airframe import AirframeConfig
 from sim_bridge.camera import Frame, PinholeCamera
 from sim_bridge.events import Event, EventMonitor
+from sim_bridge.faults import FaultInjector
 from sim_bridge.frames import Quat, quat_from_euler
 from sim_bridge.lockstep import LockstepSim, Vehicle
-from sim_bridge.scenario import DroneSpec, Scenario, episode_variant_from_env_table
+from sim_bridge.scenario import (
+    DroneSpec,
+    FaultSpec,
+    Scenario,
+    episode_variant_from_env_table,
+)
 from sim_bridge.traffic import TrafficPilot
 from sim_bridge.world import World
 
@@ -26,6 +32,29 @@ def _config(spec: DroneSpec, scenario: Scenario, seed: int, sysid: int) -> Airfr
                           wind_ned_m_s=(w.north_m_s, w.east_m_s, w.down_m_s),
                           turbulence_severity=w.turbulence_severity,
                           turbulence_seed=seed * 1000 + sysid)
+
+
+class FaultSchedule:
+    """The scenario's ``[[fault]]`` entries, injected when the clock reaches each (stepped
+    with the traffic pilots: ``update(now)`` at every step, ``due(t)`` for the stretches)."""
+
+    def __init__(self, faults: tuple[FaultSpec, ...], injector: FaultInjector) -> None:
+        self.faults = list(faults)
+        self.injector = injector
+        self.done: list[tuple[float, str]] = []
+        """(time, what was done) of every injection so far."""
+
+    @property
+    def pending(self) -> bool:
+        return bool(self.faults)
+
+    def due(self, t: float) -> bool:
+        return bool(self.faults) and t >= self.faults[0].at_s
+
+    def update(self, now: float) -> None:
+        while self.faults and now >= self.faults[0].at_s:
+            f = self.faults.pop(0)
+            self.done.append((now, self.injector.inject(f.unit, f.type, f.instance)))
 
 
 class ScenarioSim:
@@ -41,7 +70,10 @@ class ScenarioSim:
         self.sim = LockstepSim(physics_hz=physics_hz, seed=self.seed)
         ls = scenario.learner
         self.learner = self.sim.add_vehicle(_config(ls, scenario, self.seed, 1), sysid=1,
-                                            airborne=ls.start[2] > 0)
+                                            airborne=ls.start[2] > 0,
+                                            sensors=scenario.sensors)
+        self.fault_injector = FaultInjector(self.learner.autopilot, self.learner.airframe)
+        """Applies the learner's faults: the scenario's schedule, and MAVLink's."""
         self.traffic: list[TrafficPilot] = []
         self.target: Vehicle | None = None
         rngs = np.random.default_rng(self.seed).spawn(max(1, len(scenario.drones)))
@@ -53,6 +85,7 @@ class ScenarioSim:
                 self.target = v
         self.camera = PinholeCamera(scenario.camera)
         self.monitor = EventMonitor(self.world)
+        self.schedule = FaultSchedule(scenario.faults, self.fault_injector)
 
     @classmethod
     def for_episode(cls, scenario: Scenario, seed: int) -> ScenarioSim:
@@ -75,6 +108,7 @@ class ScenarioSim:
         now = self.sim.time_s
         for pilot in self.traffic:
             pilot.update(now)
+        self.schedule.update(now)
         self.sim.step()
 
     def advance(self, n: int, stop_after_python_tick: bool = False) -> int:
@@ -84,7 +118,9 @@ class ScenarioSim:
         ``LockstepSim.advance``)."""
         sim = self.sim
         dt = sim.dt
-        traffic = self.traffic
+        traffic: list[TrafficPilot | FaultSchedule] = list(self.traffic)
+        if self.schedule.pending:
+            traffic.append(self.schedule)
         done = 0
         while n > 0:
             now = sim.time_s

@@ -15,6 +15,7 @@ from autopilot_emulator.mavlink_client import MavClient
 from autopilot_emulator.mavlink_endpoint import Endpoint, Link, MemoryLink
 from autopilot_emulator.messages import PositionTarget
 from sim_bridge.bridge import SimLoop, build_scenario
+from sim_bridge.lockstep import LockstepSim
 
 ARM = mavlink.MAV_CMD_COMPONENT_ARM_DISARM
 DATA = Path(__file__).resolve().parent / "data"
@@ -23,8 +24,14 @@ DATA = Path(__file__).resolve().parent / "data"
 class Rig:
     """A hover scenario, one endpoint link of ``profile``, one client."""
 
-    def __init__(self, profile: str = "gcs") -> None:
-        self.loop = SimLoop(build_scenario("hover"))
+    def __init__(self, profile: str = "gcs", sensors: str | None = None, seed: int = 0,
+                 params: dict[str, float] | None = None) -> None:
+        if sensors is None and params is None:
+            self.loop = SimLoop(build_scenario("hover"))
+        else:
+            sim = LockstepSim(seed=seed)
+            sim.add_vehicle(params=params, sensors=sensors)
+            self.loop = SimLoop(sim)
         self.sim = self.loop.sim
         self.ep: Endpoint = self.loop.endpoint(1)
         self.mem = MemoryLink()

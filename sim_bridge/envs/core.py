@@ -188,7 +188,8 @@ class MavlinkPilotEnv(gym.Env):  # type: ignore[type-arg]
         scenario = self._episode_scenario(rng)
         check_placement(scenario, self.world)
         self.ss = ss = ScenarioSim(scenario, seed=seed, world=self.world)
-        self.endpoint = Endpoint(ss.learner.autopilot, ss.learner.airframe)
+        self.endpoint = Endpoint(ss.learner.autopilot, ss.learner.airframe,
+                                 faults=ss.fault_injector)
         link = MemoryLink()
         self.endpoint.add_link(link.vehicle, profile="onboard")
         self.client = MavClient(link.client, target_system=ss.learner.sysid)

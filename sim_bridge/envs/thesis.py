@@ -14,6 +14,8 @@ box when some of it is visible) or ``detector`` (the trained drone detector on t
 
 from __future__ import annotations
 
+import dataclasses
+
 import math
 from typing import Any
 
@@ -37,6 +39,7 @@ from sim_bridge.envs.core import EnvConfig, MavlinkPilotEnv, StepOutcome
 from sim_bridge.frames import Quat, heading_to_ned, wrap_pi
 from sim_bridge.scenario import Scenario
 from sim_bridge.scenario_sim import ScenarioSim
+from sim_bridge.sensors import sensor_profile
 
 SCALAR_LIMIT = 1000.0
 """Bound of the scalar observations (m, m/s, rad); values are clipped into it."""
@@ -57,8 +60,11 @@ class _ThesisEnv(MavlinkPilotEnv):
     kind = ""
 
     def __init__(self, scenario: str | Scenario | None = None, render_mode: str | None = None,
-                 **overrides: Any) -> None:
+                 sensors: str | None = None, **overrides: Any) -> None:
+        """``sensors``: fly the learner on this profile instead of the scenario's own."""
         sc = _scenario(scenario or self.default_scenario)
+        if sensors is not None:
+            sc = dataclasses.replace(sc, sensors=sensor_profile(sensors))
         cfg = EnvConfig.from_scenario(sc, overrides)
         if cfg.kind != self.kind:
             raise ValueError(f"scenario {sc.name!r} is a {cfg.kind} scenario, not {self.kind}")
