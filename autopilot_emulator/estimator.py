@@ -6,8 +6,8 @@ An EKF2-like filter in two parts, run at the position-loop tick:
   accelerometer bias, rotated to NED by the attitude estimate and with gravity added,
   integrates the nominal position and velocity (EKF2's output-predictor role). The heading
   integrates the gyro's yaw rate less its estimated bias.
-- **Fusion** at each GPS sample (at least ``FUSION_HZ``): a filterpy ``KalmanFilter`` over nine states (NED
-  position, NED velocity, accelerometer bias in body axes) propagates its covariance over the
+- **Fusion** at each GPS sample (at least ``FUSION_HZ``): a filterpy ``KalmanFilter`` over
+  nine states (NED position, NED velocity, accelerometer bias in body axes) propagates its covariance over the
   interval with the Jacobian at the current attitude (an extended filter: F changes with the
   attitude) and EKF2's process noises, then fuses the GPS horizontal position and 3D velocity
   that arrived since the last fusion, the mean barometric height, and (with EKF2_HGT_REF = 1)

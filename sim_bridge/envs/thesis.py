@@ -15,7 +15,6 @@ box when some of it is visible) or ``detector`` (the trained drone detector on t
 from __future__ import annotations
 
 import dataclasses
-
 import math
 from typing import Any
 
