@@ -37,6 +37,7 @@ from autopilot_emulator.messages import FRAME_BODY_NED, NavState, PositionTarget
 from autopilot_emulator.mixer import QuadXMixer
 from autopilot_emulator.params import Parameters
 from sim_bridge import native
+from sim_bridge.battery import BatteryReading
 from sim_bridge.frames import FT_TO_M, GeoOrigin, Quat, Vec3, quat_from_euler, wrap_pi
 
 INNER_LOOPS = ("auto", "compiled", "python")
@@ -58,6 +59,17 @@ class VehicleIO(Protocol):
     def check_health(self) -> str | None: ...
     def health_and_state(self) -> tuple[str | None, tuple[float, float, float, float, float,
                                                           float], Vec3]: ...
+
+
+class PowerModule(Protocol):
+    """The vehicle's battery as the autopilot's power module sees it."""
+
+    @property
+    def drawn_as(self) -> float:
+        """Charge drawn so far, A s (the counter compiled frames keep)."""
+
+    def read(self) -> BatteryReading: ...
+    def drawn_at(self, remaining: float) -> float: ...
 
 
 class Autopilot:
@@ -109,6 +121,28 @@ class Autopilot:
         self._fast_io: Any = None
         """The airframe whose OFFBOARD ticks the compiled loop runs (``enable_fast_tick``)."""
         self._fast_sp: PositionTarget | None = None
+        self._power: PowerModule | None = None
+
+    def attach_power_module(self, power: PowerModule) -> None:
+        """Read the battery through ``power``: the commander gets its reading at every
+        Python position-loop tick (its low-battery failsafes), telemetry on request."""
+        self._power = power
+
+    def read_power(self) -> BatteryReading | None:
+        """The power module's reading now; None without one."""
+        return self._power.read() if self._power is not None else None
+
+    def _battery_limit(self) -> float:
+        """The charge counter value from which a compiled tick declines (inf: never)."""
+        power = self._power
+        if power is None:
+            return math.inf
+        watch = self.commander.battery_watch()
+        if watch == math.inf:
+            return -math.inf
+        if watch == -math.inf:
+            return math.inf
+        return power.drawn_at(watch)
 
     def _on_param(self, name: str, value: float) -> None:
         self.pos_ctrl.configure(self.params)
@@ -206,6 +240,8 @@ class Autopilot:
         now = io.time_s
         if io is self._fast_io and self._fast_tick(now):
             return True
+        if self._power is not None:
+            cmd.battery = self._power.read()
         crash, (n, e, d, vn, ve, vd), (roll, pitch, yaw) = io.health_and_state()
         if crash is not None:
             cmd.on_crash(crash, now)
@@ -270,6 +306,10 @@ class Autopilot:
             self._fast_sp = sp
         c.fast_begin(cmd._offboard_time, cmd._yaw_sp, af._was_on_ground, af._air_speed,
                      cmd.thrust_sp)
+        power = self._power
+        if power is not None:
+            c.battery_drawn = power.drawn_as
+            c.battery_limit = self._battery_limit()
         return True
 
     def fast_end(self) -> int:

@@ -43,6 +43,7 @@ from autopilot_emulator.messages import (
     Result,
 )
 from autopilot_emulator.params import Parameters
+from sim_bridge.battery import BatteryReading
 from sim_bridge.frames import GeoOrigin, heading_to_ned, wrap_pi
 
 NAN = float("nan")
@@ -56,10 +57,18 @@ MAX_ACCEL_M_S2 = 20.0
 ALTITUDE_REACHED_M = 0.8
 """Takeoff counts as done within this altitude error (PX4 NAV_MC_ALT_RAD)."""
 
+# Battery warning levels (PX4 battery_status.warning; MAV_BATTERY_CHARGE_STATE is one more).
+BATTERY_OK = 0
+BATTERY_LOW = 1
+BATTERY_CRITICAL = 2
+BATTERY_EMERGENCY = 3
+_BATTERY_NAMES = ("ok", "low", "critical", "emergency")
+
 # STATUSTEXT severities.
 SEV_CRITICAL = mavlink.MAV_SEVERITY_CRITICAL
 SEV_WARNING = mavlink.MAV_SEVERITY_WARNING
 SEV_INFO = mavlink.MAV_SEVERITY_INFO
+SEV_EMERGENCY = mavlink.MAV_SEVERITY_EMERGENCY
 
 
 @dataclass(slots=True)
@@ -155,6 +164,14 @@ class Commander:
         self._takeoff_target_down = 0.0
         self._rtl_phase = ""
         self._climb_intent = False
+        self.battery: BatteryReading | None = None
+        """The power module's latest reading (the autopilot's position-loop tick sets it)."""
+        self.battery_warning = BATTERY_OK
+        """Worst battery level seen (PX4 keeps the worst: a recovering voltage does not
+        clear it)."""
+        self._bat_action = 0
+        self._bat_why = ""
+        self._bat_action_due = math.inf
 
     # -- reporting --------------------------------------------------------------------------
     def _say(self, severity: int, text: str) -> None:
@@ -273,6 +290,7 @@ class Commander:
             return self._reject(TEMPORARILY_REJECTED, "Disarming denied: not landed")
         self.armed = False
         self._landed_timer = 0.0
+        self._bat_action_due = math.inf
         self._say(SEV_INFO, f"Disarmed by {reason}")
         return Result(ACCEPTED)
 
@@ -289,6 +307,7 @@ class Commander:
         if state is NavState.AUTO_TAKEOFF:
             self._takeoff_target_down = self._takeoff_down(NAN)
         self.failsafe = None
+        self._bat_action_due = math.inf  # PX4: the user may switch modes during the delay
         self._enter(state, now)
         return Result(ACCEPTED)
 
@@ -305,6 +324,7 @@ class Commander:
             return self._reject(DENIED, "Takeoff denied: target altitude below 0.5 m")
         self._takeoff_target_down = target_down
         self.failsafe = None
+        self._bat_action_due = math.inf
         self._enter(NavState.AUTO_TAKEOFF, now)
         if math.isfinite(yaw_deg):
             self._hold_yaw = math.radians(yaw_deg)
@@ -439,6 +459,77 @@ class Commander:
         elif state in _MANUAL_STATES and not self.manual_ok(now):
             action = {1: 5, 2: 3, 3: 4, 5: 6, 6: 7}.get(int(self.params["NAV_RCL_ACT"]), 5)
             self._fallback(action, "manual control lost", now)
+        if self.battery is not None:
+            self._battery_failsafe(now, self.battery)
+
+    # -- battery ----------------------------------------------------------------------------
+    def battery_level(self, remaining: float) -> int:
+        """BATTERY_OK .. BATTERY_EMERGENCY for this charge (0..1), by BAT_*_THR (PX4: the
+        level is reached below its threshold)."""
+        pv = self._pv
+        if remaining < pv["BAT_EMERGEN_THR"]:
+            return BATTERY_EMERGENCY
+        if remaining < pv["BAT_CRIT_THR"]:
+            return BATTERY_CRITICAL
+        if remaining < pv["BAT_LOW_THR"]:
+            return BATTERY_LOW
+        return BATTERY_OK
+
+    def battery_watch(self) -> float:
+        """The charge (0..1) at or below which the next battery event is due: +inf while a
+        failsafe action waits out COM_FAIL_ACT_T (every tick counts), -inf when no event is
+        left. A compiled tick hands over to the Python tick from there."""
+        if self._bat_action_due < math.inf:
+            return math.inf
+        pv = self._pv
+        level = self.battery_warning
+        if level == BATTERY_OK:
+            return pv["BAT_LOW_THR"]
+        if level == BATTERY_LOW:
+            return pv["BAT_CRIT_THR"]
+        if level == BATTERY_CRITICAL:
+            return pv["BAT_EMERGEN_THR"]
+        return -math.inf
+
+    def _battery_failsafe(self, now: float, bat: BatteryReading) -> None:
+        """PX4's low-battery failsafe: a STATUSTEXT at each new level; at critical and
+        emergency the COM_LOW_BAT_ACT action after COM_FAIL_ACT_T in Hold."""
+        level = self.battery_level(bat.remaining)
+        if level > self.battery_warning:
+            self.battery_warning = level
+            self._battery_event(level, bat, now)
+        if now >= self._bat_action_due:
+            self._bat_action_due = math.inf
+            self._fallback(self._bat_action, self._bat_why, now)
+
+    def _battery_event(self, level: int, bat: BatteryReading, now: float) -> None:
+        pct = bat.remaining * 100.0
+        if level == BATTERY_LOW:
+            self._say(SEV_WARNING, f"Low battery level! Return advised ({pct:.0f}% remaining)")
+            return
+        sev = SEV_CRITICAL if level == BATTERY_CRITICAL else SEV_EMERGENCY
+        name = _BATTERY_NAMES[level]
+        self._say(sev, f"{name.capitalize()} battery level! ({pct:.0f}% remaining, "
+                  f"{bat.voltage_v:.2f} V)")
+        act = int(self._pv["COM_LOW_BAT_ACT"])
+        if act not in (2, 3) or self.landed:
+            return  # warning only (COM_LOW_BAT_ACT 0; on the ground nothing to do)
+        # In COM_OBL_RC_ACT numbering: 3 Return, 4 Land.
+        action = 3 if act == 3 and level == BATTERY_CRITICAL else 4
+        target = NavState.AUTO_RTL if action == 3 else NavState.AUTO_LAND
+        if self.nav_state is target or (target is NavState.AUTO_LAND and self._rtl_phase == "land"):
+            return  # doing it already
+        why = f"battery {name}"
+        delay = self._pv["COM_FAIL_ACT_T"]
+        if delay <= 0.0:
+            self._fallback(action, why, now)
+            return
+        self._bat_action = action
+        self._bat_why = why
+        self._bat_action_due = now + delay
+        self.failsafe = why
+        self._say(SEV_CRITICAL, f"Failsafe: {why}, holding, {target.px4_name} in {delay:g} s")
+        self._enter(NavState.AUTO_LOITER, now)
 
     def _fallback(self, action: float, why: str, now: float) -> None:
         """Failsafe action in COM_OBL_RC_ACT numbering."""

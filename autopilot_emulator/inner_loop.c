@@ -21,6 +21,13 @@
  * changing nothing, wherever the Python tick would do anything else (a crash, a lost stream,
  * the land detector counting): the Python tick then runs.
  *
+ * Every frame also adds the battery current of its ESC commands to the loop's charge counter
+ * (``configure_battery``, ``battery_drawn``): the same sum, in the same order, as
+ * ``sim_bridge.battery.Battery.frame`` makes on the Python path, so the charge drawn is the same
+ * to the bit whichever path ran the frames. A compiled OFFBOARD tick declines (the Python tick
+ * runs) once the counter reaches ``battery_limit``: the charge at which the commander's next
+ * battery event is due.
+ *
  * Build flags keep the arithmetic IEEE: no -ffast-math, no contraction into FMA.
  */
 
@@ -473,6 +480,7 @@ typedef struct {
     double est[9]; /* n e d vn ve vd roll pitch yaw */
     double last_now;
     long ticks;
+    double bat_limit; /* charge counter value from which the tick is left to Python */
 } Offboard;
 
 typedef struct {
@@ -483,6 +491,14 @@ typedef struct {
     int att_div;
     double fixed; /* ESC command of every motor while >= 0 (off / idle); < 0: controlled */
     int frozen;   /* a crashed FDM: no run */
+    /* Battery charge counter (configure_battery); off until configured. */
+    int bat_on;
+    double bat_c[3];    /* per motor: I(u) = u (c1 + u (c2 + u c3)), A, clamped at 0 */
+    double bat_base_a;  /* current with the motors stopped (avionics), A */
+    double bat_drain_a; /* > 0: fixed drain current while any motor turns (SIM_BAT_DRAIN), A */
+    double bat_dt;      /* frame length, s */
+    double bat_max;     /* the counter stops here (SIM_BAT_MIN_PCT), A s */
+    double bat_drawn;   /* charge drawn, A s */
     PyObject *get[N_GET];
     PyObject *set[N_SET];
     PyObject *run;
@@ -525,7 +541,31 @@ static int loop_init(LoopObject *self, PyObject *args, PyObject *kwds) {
     self->att_div = att_div;
     self->fixed = 0.0;
     self->frozen = 0;
+    self->bat_on = 0;
+    self->bat_drawn = 0.0;
+    self->ob.bat_limit = INFINITY;
     return 0;
+}
+
+/* The battery current of one frame's ESC commands (Battery.frame_current_a), A. */
+static double frame_current(const LoopObject *L, const double *u) {
+    if (L->bat_drain_a > 0.0) {
+        int on = u[0] > 0.0 || u[1] > 0.0 || u[2] > 0.0 || u[3] > 0.0;
+        return on ? L->bat_base_a + L->bat_drain_a : L->bat_base_a;
+    }
+    double total = L->bat_base_a;
+    for (int i = 0; i < 4; i++) {
+        double x = u[i];
+        double a = x * (L->bat_c[0] + x * (L->bat_c[1] + x * L->bat_c[2]));
+        total = total + (a > 0.0 ? a : 0.0);
+    }
+    return total;
+}
+
+/* One frame's charge into the counter (Battery.frame). */
+static void battery_frame(LoopObject *L, const double *u) {
+    double d = L->bat_drawn + frame_current(L, u) * L->bat_dt;
+    L->bat_drawn = d > L->bat_max ? L->bat_max : d;
 }
 
 static PyObject *esc_tuple(const InnerLoop *s) {
@@ -738,8 +778,9 @@ static int fast_prepare(LoopObject *self, double now, Prepared *pre) {
     pre->phi = phi;
     pre->theta = theta;
     pre->yaw = yaw;
-    /* Commander._failsafes: the OFFBOARD stream. */
+    /* Commander._failsafes: the OFFBOARD stream; a battery event due. */
     if (now - o->offboard_time > o->of_loss_t) return 0;
+    if (self->bat_drawn >= o->bat_limit) return 0;
     /* Commander._offboard_setpoint. */
     long m = o->mask;
     const double *sp = o->sp;
@@ -866,6 +907,23 @@ static PyObject *loop_offboard_tick(LoopObject *self, PyObject *const *args, Py_
     Py_RETURN_TRUE;
 }
 
+/* configure_battery((c1, c2, c3, base_a, drain_a, dt, max_as)): the charge counter's model. */
+static PyObject *loop_configure_battery(LoopObject *self, PyObject *args) {
+    double v[7];
+    if (tuple_doubles(args, 7, v, "configure_battery") < 0) return NULL;
+    if (!(v[5] > 0.0)) {
+        PyErr_SetString(PyExc_ValueError, "configure_battery: dt must be > 0");
+        return NULL;
+    }
+    for (int i = 0; i < 3; i++) self->bat_c[i] = v[i];
+    self->bat_base_a = v[3];
+    self->bat_drain_a = v[4];
+    self->bat_dt = v[5];
+    self->bat_max = v[6];
+    self->bat_on = 1;
+    Py_RETURN_NONE;
+}
+
 static PyObject *loop_reset_rate(LoopObject *self, PyObject *unused) {
     rate_reset(&self->s);
     Py_RETURN_NONE;
@@ -964,6 +1022,32 @@ static PyObject *loop_get_esc(LoopObject *self, void *closure) { return esc_tupl
 static PyObject *loop_get_faults(LoopObject *self, void *closure) {
     return PyLong_FromLong(self->s.faults);
 }
+static PyObject *loop_get_bat_drawn(LoopObject *self, void *closure) {
+    return PyFloat_FromDouble(self->bat_drawn);
+}
+static int loop_set_bat_drawn(LoopObject *self, PyObject *value, void *closure) {
+    double d = value == NULL ? -1.0 : PyFloat_AsDouble(value);
+    if (d == -1.0 && PyErr_Occurred()) return -1;
+    if (!(d >= 0.0)) {
+        PyErr_SetString(PyExc_ValueError, "battery_drawn must be >= 0");
+        return -1;
+    }
+    self->bat_drawn = d;
+    return 0;
+}
+static PyObject *loop_get_bat_limit(LoopObject *self, void *closure) {
+    return PyFloat_FromDouble(self->ob.bat_limit);
+}
+static int loop_set_bat_limit(LoopObject *self, PyObject *value, void *closure) {
+    double d = value == NULL ? NAN : PyFloat_AsDouble(value);
+    if (d == -1.0 && PyErr_Occurred()) return -1;
+    if (d != d) {
+        PyErr_SetString(PyExc_ValueError, "battery_limit must be a number (inf: none)");
+        return -1;
+    }
+    self->ob.bat_limit = d;
+    return 0;
+}
 
 static PyMethodDef loop_methods[] = {
     {"configure", (PyCFunction)loop_configure, METH_VARARGS,
@@ -974,6 +1058,9 @@ static PyMethodDef loop_methods[] = {
     {"set_mode", (PyCFunction)loop_set_mode, METH_VARARGS,
      "set_mode(fixed, frozen): fixed ESC command (< 0: controlled); frozen: skip run()"},
     {"reset_rate", (PyCFunction)loop_reset_rate, METH_NOARGS, "zero the rate-loop state"},
+    {"configure_battery", (PyCFunction)loop_configure_battery, METH_VARARGS,
+     "configure_battery((c1, c2, c3, base_a, drain_a, dt, max_as)): the per-frame charge "
+     "counter (Battery.frame)"},
     {"configure_position", (PyCFunction)loop_configure_position, METH_VARARGS,
      "configure_position(gains): pos_p[3] vel_p[3] vel_i[3] vel_d[3] hover thr_min thr_max "
      "thr_xy_marg tilt_max cos_tilt_max vel_max_xy vel_max_up vel_max_dn veld_alpha dt "
@@ -1010,6 +1097,10 @@ static PyMethodDef loop_methods[] = {
 static PyGetSetDef loop_getset[] = {
     {"esc", (getter)loop_get_esc, NULL, "ESC commands of the last step", NULL},
     {"faults", (getter)loop_get_faults, NULL, "mixes refused for a NaN input", NULL},
+    {"battery_drawn", (getter)loop_get_bat_drawn, (setter)loop_set_bat_drawn,
+     "the battery charge counter, A s", NULL},
+    {"battery_limit", (getter)loop_get_bat_limit, (setter)loop_set_bat_limit,
+     "counter value from which compiled OFFBOARD ticks decline (inf: none)", NULL},
     {NULL, NULL, NULL, NULL, NULL},
 };
 
@@ -1066,6 +1157,7 @@ static int run_frame(PyObject *loops, long tick) {
             mix(s);
             for (int i = 0; i < 4; i++) u[i] = s->esc[i];
         }
+        if (L->bat_on) battery_frame(L, u);
         if (L->frozen) continue;
         for (int i = 0; i < 4; i++) {
             PyObject *x = PyFloat_FromDouble(u[i]);

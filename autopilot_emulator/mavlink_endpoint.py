@@ -42,6 +42,7 @@ from autopilot_emulator.messages import (
 )
 from autopilot_emulator.params import INT32, ParameterError
 from autopilot_emulator.tlog import TlogWriter
+from sim_bridge.battery import AMP_SECONDS_PER_MAH
 from sim_bridge.frames import quat_from_euler, wrap_pi
 
 COMPID = mavlink.MAV_COMP_ID_AUTOPILOT1
@@ -88,10 +89,17 @@ QUIET_RATES_HZ: dict[str, float] = {"HEARTBEAT": HEARTBEAT_HZ}
 PROFILES: dict[str, dict[str, float]] = {
     "gcs": GCS_RATES_HZ, "onboard": ONBOARD_RATES_HZ, "quiet": QUIET_RATES_HZ}
 
-# The battery is not modelled: a full 4S pack is reported (QGC and MAVSDK expect the stream).
-BATTERY_CELLS = 4
-BATTERY_CELL_MV = 4050
-"""Reported cell voltage, mV (a 4S LiPo near full)."""
+# BATTERY_STATUS / SYS_STATUS report the power module (the simulated pack, sim_bridge/battery.py).
+BATTERY_STATUS_CELLS = 10
+"""Cells in BATTERY_STATUS.voltages; cells 11-14 go to voltages_ext."""
+UNKNOWN_MV = 65535
+"""MAVLink: a voltage (mV, uint16) not measured."""
+BATTERY_TEMPERATURE_UNKNOWN = 32767
+"""MAVLink: temperature (cdegC, int16) not measured."""
+CHARGE_STATES = (mavlink.MAV_BATTERY_CHARGE_STATE_OK, mavlink.MAV_BATTERY_CHARGE_STATE_LOW,
+                 mavlink.MAV_BATTERY_CHARGE_STATE_CRITICAL,
+                 mavlink.MAV_BATTERY_CHARGE_STATE_EMERGENCY)
+"""MAV_BATTERY_CHARGE_STATE by the commander's battery level (OK, LOW, CRITICAL, EMERGENCY)."""
 
 # Simulated GNSS quality reported in GPS_RAW_INT (truth navigation, a good 3D fix).
 GPS_FIX_TYPE = mavlink.GPS_FIX_TYPE_3D_FIX
@@ -896,8 +904,14 @@ class Endpoint:
             health = 0
         elif cmd.arming_check(now):
             health &= ~mavlink.MAV_SYS_STATUS_PREARM_CHECK
-        mv = BATTERY_CELLS * BATTERY_CELL_MV
-        return codec.sys_status_encode(SENSORS, SENSORS, health, 0, mv, -1, 100, 0, 0, 0, 0, 0,
+        bat = self.autopilot.read_power()
+        if bat is None:
+            mv, ca, pct = UNKNOWN_MV, -1, -1
+        else:
+            mv = min(int(round(bat.voltage_v * 1000.0)), UNKNOWN_MV - 1)
+            ca = min(int(round(bat.current_a * 100.0)), 32767)
+            pct = int(round(bat.remaining * 100.0))
+        return codec.sys_status_encode(SENSORS, SENSORS, health, 0, mv, ca, pct, 0, 0, 0, 0, 0,
                                        0)
 
     def _extended_sys_state(self, codec: Any, now: float) -> Any:
@@ -965,10 +979,25 @@ class Endpoint:
         return codec.vfr_hud_encode(ground, ground, heading, throttle, alt, -vd)
 
     def _battery_status(self, codec: Any, now: float) -> Any:
-        cells = [BATTERY_CELL_MV] * BATTERY_CELLS + [65535] * (10 - BATTERY_CELLS)
+        bat = self.autopilot.read_power()
+        if bat is None:
+            return codec.battery_status_encode(
+                0, mavlink.MAV_BATTERY_FUNCTION_ALL, mavlink.MAV_BATTERY_TYPE_LIPO,
+                BATTERY_TEMPERATURE_UNKNOWN, [UNKNOWN_MV] * BATTERY_STATUS_CELLS, -1, -1, -1, -1)
+        # No per-cell sensing: every cell reads the pack's average, as PX4 reports it then.
+        n = bat.n_cells
+        cell_mv = min(int(round(bat.voltage_v / n * 1000.0)), UNKNOWN_MV - 1)
+        cells = [cell_mv] * min(n, BATTERY_STATUS_CELLS) + [UNKNOWN_MV] * max(
+            0, BATTERY_STATUS_CELLS - n)
+        ext = [cell_mv] * max(0, min(n - BATTERY_STATUS_CELLS, 4)) + [0] * 4
+        left_as = bat.remaining * bat.capacity_mah * AMP_SECONDS_PER_MAH
+        time_s = int(left_as / bat.current_a) if bat.current_a > 0.0 else 0
+        state = CHARGE_STATES[self.commander.battery_level(bat.remaining)]
         return codec.battery_status_encode(
-            0, mavlink.MAV_BATTERY_FUNCTION_ALL, mavlink.MAV_BATTERY_TYPE_LIPO, 32767, cells, -1,
-            -1, -1, 100)
+            0, mavlink.MAV_BATTERY_FUNCTION_ALL, mavlink.MAV_BATTERY_TYPE_LIPO,
+            BATTERY_TEMPERATURE_UNKNOWN, cells, min(int(round(bat.current_a * 100.0)), 32767),
+            int(round(bat.discharged_mah)), -1, int(round(bat.remaining * 100.0)), time_s,
+            state, ext[:4])
 
     def _autopilot_version(self, link: Link) -> Any:
         uid = 0x4344_0000_0000_0000 | self.sysid  # "CD" + sysid

@@ -134,6 +134,35 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
     _f("RTL_RETURN_ALT", 30.0, 0.0, 150.0, "m", "PX4 default 60; 30 suits the thesis geofence"),
     _f("NAV_ACC_RAD", 2.0, 0.05, 200.0, "m",
        "ours: RTL starts its descent within this of home (PX4's default is 10 m)"),
+    # Battery [lib/battery module.yaml, commander_params.c] and its SITL simulation
+    # [battery_simulator_params.c]; the simulated pack is sim_bridge/battery.py.
+    _i("BAT1_N_CELLS", 4, 1, 16, "-",
+       "F450: 4S, the pack the JSBSim E305 motor model's 14.63 V supply stands for "
+       "(PX4 default 0: unset)"),
+    _f("BAT1_CAPACITY", 5000.0, 1.0, 100000.0, "mAh",
+       "F450: a 4S 5000 mAh LiPo, the usual F450 pack (about 0.5 kg of the 1.4 kg take-off "
+       "mass; the model draws 12.6 A in hover: 20 min to BAT_LOW_THR, 24 min to empty); "
+       "PX4 default -1 (unknown)"),
+    _f("BAT1_V_CHARGED", 4.05, 3.0, 5.0, "V", "PX4: full cell, open circuit"),
+    _f("BAT1_V_EMPTY", 3.6, 2.5, 4.5, "V",
+       "PX4 (lib/battery module.yaml; 3.5 in the older battery_params.c): empty cell"),
+    _f("BAT1_R_INTERNAL", 0.005, 0.0, 0.2, "ohm",
+       "ours: per cell, a 5000 mAh 40C LiPo (20 mOhm for the 4S pack); PX4's default -1 "
+       "(estimate it online) is not emulated"),
+    _f("BAT_LOW_THR", 0.15, 0.12, 0.5, "norm", "PX4: warning below this charge"),
+    _f("BAT_CRIT_THR", 0.07, 0.05, 0.25, "norm", "PX4: COM_LOW_BAT_ACT below this charge"),
+    _f("BAT_EMERGEN_THR", 0.05, 0.03, 0.1, "norm", "PX4: land below this (actions 2, 3)"),
+    _i("COM_LOW_BAT_ACT", 0, 0, 3, "enum",
+       "PX4: 0 Warning, 2 Land at critical, 3 Return at critical and Land at emergency "
+       "(1 is not in PX4's enum: refused)"),
+    _f("COM_FAIL_ACT_T", 5.0, 0.0, 25.0, "s",
+       "PX4: hold this long before the battery failsafe's action (ours: only the battery "
+       "failsafe waits; the others act at once, as before)"),
+    _f("SIM_BAT_DRAIN", 0.0, 0.0, 86400.0, "s",
+       "PX4 SITL 60 (full to empty in that time, while any motor turns); ours 0: the current "
+       "from the motors' load model"),
+    _f("SIM_BAT_MIN_PCT", 0.0, 0.0, 100.0, "%",
+       "PX4 SITL 50 (the drain stops there); ours 0: drain to empty"),
     _i("MAV_SYS_ID", 1, 1, 250, "-", "PX4"),
     _i("MAV_COMP_ID", 1, 1, 250, "-", "PX4"),
     _i("MAV_TYPE", 2, 0, 22, "enum", "PX4: 2 quadrotor"),
@@ -141,6 +170,23 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
 )
 
 SPECS_BY_NAME: dict[str, ParamSpec] = {spec.name: spec for spec in PARAM_SPECS}
+
+REFUSED_VALUES: dict[str, tuple[float, ...]] = {"COM_LOW_BAT_ACT": (1.0,)}
+"""Values inside a parameter's bounds that PX4's enum leaves out."""
+
+
+def relation_error(values: Mapping[str, float]) -> str:
+    """Why these values do not hold together ("" when they do): the battery thresholds must
+    fall (low > critical > emergency, PX4's documented order) and a full cell must read above
+    an empty one."""
+    low, crit, emerg = values["BAT_LOW_THR"], values["BAT_CRIT_THR"], values["BAT_EMERGEN_THR"]
+    if not low > crit > emerg:
+        return (f"battery thresholds must fall: BAT_LOW_THR {low:g} > BAT_CRIT_THR {crit:g} > "
+                f"BAT_EMERGEN_THR {emerg:g}")
+    if not values["BAT1_V_EMPTY"] < values["BAT1_V_CHARGED"]:
+        return (f"BAT1_V_EMPTY {values['BAT1_V_EMPTY']:g} V must be below BAT1_V_CHARGED "
+                f"{values['BAT1_V_CHARGED']:g} V")
+    return ""
 
 
 class ParameterError(ValueError):
@@ -159,7 +205,10 @@ class Parameters:
         self._view = MappingProxyType(self._values)
         self._listeners: list[Callable[[str, float], None]] = []
         for name, value in (overrides or {}).items():
-            self.set(name, value)
+            self.set(name, value, check_relations=False)
+        why = relation_error(self._values)
+        if why:
+            raise ParameterError(why)
 
     def __getitem__(self, name: str) -> float:
         try:
@@ -192,8 +241,9 @@ class Parameters:
         except KeyError:
             raise ParameterError(f"unknown parameter {name!r}") from None
 
-    def set(self, name: str, value: float) -> float:
-        """Set a parameter; returns the stored value. Raises ParameterError when refused."""
+    def set(self, name: str, value: float, check_relations: bool = True) -> float:
+        """Set a parameter; returns the stored value. Raises ParameterError when refused
+        (``check_relations`` False: the constructor checks them once all overrides are in)."""
         spec = self.spec(name)
         value = float(value)
         if not math.isfinite(value):
@@ -205,6 +255,12 @@ class Parameters:
             raise ParameterError(
                 f"{name}: {value:g} outside [{spec.min:g}, {spec.max:g}] {spec.unit}"
             )
+        if value in REFUSED_VALUES.get(name, ()):
+            raise ParameterError(f"{name}: {value:g} is not a valid value")
+        if check_relations:
+            why = relation_error({**self._values, name: value})
+            if why:
+                raise ParameterError(f"{name}: {value:g} refused: {why}")
         self._values[name] = value
         for listener in self._listeners:
             listener(name, value)

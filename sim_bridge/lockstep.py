@@ -8,6 +8,12 @@ seed and same commands give the same trajectory, bit for bit.
 ``advance(n)`` is ``n`` calls of ``step()`` with the same result to the bit, faster: with the
 compiled inner loop, the outer steps run in Python at their ticks and every stretch of frames
 between them runs in C (inner loops, ESC writes, JSBSim) in one call.
+
+Each vehicle carries a battery (``sim_bridge.battery``) that every frame drains by the current
+of that frame's ESC commands: ``step()`` adds it in Python after the FDMs ran, a C stretch in
+its frame loop, in the same order with the same arithmetic, so the charge drawn is the same to
+the bit whichever path advanced the frames (the C counter starts from the battery's value and
+is read back after every stretch).
 """
 
 from __future__ import annotations
@@ -20,15 +26,17 @@ from autopilot_emulator.autopilot import Autopilot
 from autopilot_emulator.commander import VehicleEstimate
 from autopilot_emulator.params import Parameters
 from sim_bridge.airframe import AirframeConfig, F450Airframe
+from sim_bridge.battery import Battery, BatteryConfig, PowerModule
 
 
 @dataclass
 class Vehicle:
-    """One drone: airframe and the autopilot that flies it."""
+    """One drone: airframe, battery and the autopilot that flies it."""
 
     sysid: int
     airframe: F450Airframe
     autopilot: Autopilot
+    battery: Battery
 
     @property
     def commander(self):  # noqa: ANN201 - convenience accessor
@@ -76,18 +84,25 @@ class LockstepSim:
         params: dict[str, float] | None = None,
         sysid: int | None = None,
         airborne: bool = False,
+        battery_soc: float = 1.0,
     ) -> Vehicle:
         """Add an F450 at the configured start: on its gear, or with ``airborne`` (and
-        ``start_alt_m`` > 0) already flying and holding position there."""
+        ``start_alt_m`` > 0) already flying and holding position there. Its battery is the
+        pack the BAT1_* and SIM_BAT_* parameters describe, charged to ``battery_soc`` (0..1;
+        a simulator facility, like ``airborne``)."""
         if self.steps:
             raise RuntimeError("vehicles must be added before the first step")
         cfg = replace(config or AirframeConfig(), physics_hz=self.physics_hz)
         sysid = sysid if sysid is not None else len(self.vehicles) + 1
         prm = Parameters({"MAV_SYS_ID": sysid, **(params or {})})
+        battery = Battery(BatteryConfig.from_params(prm.values, battery_soc), self.dt)
         airframe = F450Airframe(cfg)
         ap = Autopilot(prm, self.physics_hz, self.position_hz, cfg.origin,
                        inner_loop=self.inner_loop)
-        vehicle = Vehicle(sysid, airframe, ap)
+        ap.attach_power_module(PowerModule(battery, airframe))
+        if ap._c is not None:
+            ap._c.configure_battery(battery.counter_config())
+        vehicle = Vehicle(sysid, airframe, ap, battery)
         self._fast = None  # advance() binds the vehicles anew
         if airborne:
             if cfg.start_alt_m <= 0.0:
@@ -104,6 +119,8 @@ class LockstepSim:
             v.autopilot.step(v.airframe)
         for v in self.vehicles:
             v.airframe.step()
+        for v in self.vehicles:
+            v.battery.frame(v.airframe.motor_commands)
         self.steps += 1
 
     def _bind(self) -> bool:
@@ -145,7 +162,9 @@ class LockstepSim:
         while n > 0:
             if self._fast_ticks and all(v.autopilot.fast_begin() for v in vehicles):
                 for v in vehicles:
-                    v.autopilot._c.set_mode(-1.0, False)  # type: ignore[union-attr]
+                    c = v.autopilot._c
+                    c.set_mode(-1.0, False)  # type: ignore[union-attr]
+                    c.battery_drawn = v.battery.drawn_as  # type: ignore[union-attr]
                 k = module.advance_fast(loops, n, self.steps, self.steps, self.dt,
                                         vehicles[0].autopilot._div)
                 for v in vehicles:
@@ -166,6 +185,7 @@ class LockstepSim:
                 fixed = ap.fixed_esc
                 ap._c.set_mode(-1.0 if fixed is None else fixed,  # type: ignore[union-attr]
                                af.crashed is not None)
+                ap._c.battery_drawn = v.battery.drawn_as  # type: ignore[union-attr]
             if python_tick and stop_after_python_tick:
                 k = 1
             c_advance(loops, k, self.steps)
@@ -186,6 +206,7 @@ class LockstepSim:
             fixed = ap.fixed_esc
             af.motor_commands = (ap._c.esc if fixed is None  # type: ignore[union-attr]
                                  else (fixed, fixed, fixed, fixed))
+            v.battery.drawn_as = ap._c.battery_drawn  # type: ignore[union-attr]
             if af.crashed is None:
                 af.steps += k
                 af.time_s = af.steps * af.dt

@@ -23,9 +23,10 @@ class Flight:
     """One vehicle in lockstep with convenience calls returning the commander's Result."""
 
     def __init__(self, params: dict[str, float] | None = None,
-                 config: AirframeConfig | None = None, inner_loop: str = "auto") -> None:
+                 config: AirframeConfig | None = None, inner_loop: str = "auto",
+                 battery_soc: float = 1.0) -> None:
         self.sim = LockstepSim(inner_loop=inner_loop)
-        self.v: Vehicle = self.sim.add_vehicle(config, params)
+        self.v: Vehicle = self.sim.add_vehicle(config, params, battery_soc=battery_soc)
         self.cmd = self.v.autopilot.commander
         self.client = ScriptedClient(self.sim, self.v)
         self.sim.run(0.2)
