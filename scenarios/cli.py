@@ -39,7 +39,11 @@ def emit_json(obj: dict[str, Any], print_it: bool = True, path: Path | None = No
 def _cmd_validate_flight(args: argparse.Namespace) -> int:
     from scenarios.validate_flight import check, format_table, validate_flight
 
-    out = validate_flight(args.plot, tuple(args.wind), args.turbulence, args.seed)
+    try:
+        out = validate_flight(args.plot, tuple(args.wind), args.turbulence, args.seed,
+                              sensors=args.sensors, hover_s=args.hover_s)
+    except ValueError as exc:
+        raise SystemExit(f"counterdrone validate-flight: {exc}") from None
     failed = [k for k, ok in check(out).items() if not ok]
     if not args.json:
         print(format_table(out))
@@ -407,6 +411,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--turbulence", type=int, default=0, choices=range(8), metavar="0-7",
                    help="Dryden turbulence severity (3 light, 4 moderate, 6 severe)")
     p.add_argument("--seed", type=int, default=0, help="turbulence seed")
+    p.add_argument("--sensors", default="ideal", metavar="PROFILE",
+                   help="sensor profile of the vehicle's navigation (default ideal: truth)")
+    p.add_argument("--hover-s", type=float, default=30.0, metavar="S",
+                   help="length of the OFFBOARD position-hold hover, s (> 0; default 30)")
     p.set_defaults(func=_cmd_validate_flight)
 
     p = sub.add_parser("bridge", help="run a scenario in real time with its MAVLink endpoint")

@@ -1,10 +1,13 @@
-"""Flight validation: the F450 flown through its commander and offboard setpoints only.
+"""Flight validation: the F450 flown through its MAVLink endpoint, as an offboard client.
 
 The manoeuvres follow thesis section III.2 (AirSim's quadrotor was trusted after flying the
 same commands in simulation and reality: a circle of 10 m radius and a square of 5 m side,
 compared by symmetric Hausdorff distance, 1.47 m and 0.65 m) plus the step responses a PX4
-tuning session looks at. Every command goes through ``Commander.handle_command`` /
-``set_position_target``, the calls the MAVLink endpoint makes; nothing touches the FDM state.
+tuning session looks at. Every command and setpoint is an encoded MAVLink message
+(COMMAND_LONG, SET_POSITION_TARGET_LOCAL_NED) over an in-memory link to the vehicle's
+``Endpoint``; the client never calls the commander or touches the FDM state. The figures
+measure the truth (the airframe: the flight's real response); the telemetry the vehicle
+sends (LOCAL_POSITION_NED, GPS_RAW_INT) is compared with it over the hover.
 """
 
 from __future__ import annotations
@@ -14,11 +17,15 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
+from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
-from autopilot_emulator.messages import CommandLong, NavState, PositionTarget
+from autopilot_emulator.mavlink_client import MavClient
+from autopilot_emulator.mavlink_endpoint import Endpoint, MemoryLink
+from autopilot_emulator.messages import PositionTarget
 from sim_bridge.airframe import AirframeConfig, F450Airframe
 from sim_bridge.frames import wrap_pi
 from sim_bridge.lockstep import LockstepSim, Vehicle
@@ -105,35 +112,102 @@ class Trace:
         return (np.array(self.t), np.array(self.pos), np.array(self.vel), np.array(self.yaw))
 
 
+@dataclass
+class EstimateLog:
+    """What the vehicle reported during one stretch, beside the truth at each report."""
+
+    pos_err_m: list[float] = field(default_factory=list)
+    """|LOCAL_POSITION_NED position - true position| (3D, m), one per LOCAL_POSITION_NED."""
+    eph_m: list[float] = field(default_factory=list)
+    """GPS_RAW_INT eph / 100, m, one per GPS_RAW_INT."""
+
+
 class ScriptedClient:
-    """Drives one vehicle as an offboard companion computer would, with the sim's clock."""
+    """Drives one vehicle as an offboard companion computer would, with the sim's clock.
+
+    Every command and setpoint is an encoded MAVLink message over an in-memory link to the
+    vehicle's ``Endpoint`` (onboard profile); every COMMAND_LONG must come back ACCEPTED.
+    Setpoints are streamed at SETPOINT_HZ and the endpoint is polled (and its due telemetry
+    sent) at the position-loop rate, both counted from the start of each ``fly``; a command
+    is polled at once (the in-process link has no latency), so it acts at the moment it is
+    sent, as a direct call would.
+    """
 
     def __init__(self, sim: LockstepSim, vehicle: Vehicle) -> None:
         self.sim = sim
         self.v = vehicle
-        self.cmd = vehicle.autopilot.commander
+        self.endpoint = Endpoint(vehicle.autopilot, vehicle.airframe)
+        self.mem = MemoryLink()
+        self.endpoint.add_link(self.mem.vehicle, profile="onboard")
+        self.mav = MavClient(self.mem.client, target_system=vehicle.sysid)
         self._every = int(round(sim.physics_hz / SETPOINT_HZ))
+        self._poll_every = int(round(sim.physics_hz / sim.position_hz))
+        self._log: EstimateLog | None = None
+        self.heartbeat: Any = None
+        """The last HEARTBEAT received."""
+        self.gps_eph_sent: list[int] = []
+        """eph of every GPS_RAW_INT received (cm, as sent)."""
 
-    def command(self, command: int, *params: float) -> None:
-        p = tuple(params) + (0.0,) * (7 - len(params))
-        res = self.cmd.handle_command(CommandLong(command, p), self.sim.time_s)  # type: ignore[arg-type]
-        if not res.accepted:
-            raise RuntimeError(f"command {command} refused: {res.reason}")
+    def _receive(self) -> list[Any]:
+        """Decode what arrived; log the estimate against truth at this instant."""
+        msgs = self.mav.recv()
+        log = self._log
+        for m in msgs:
+            kind = m.get_type()
+            if kind == "LOCAL_POSITION_NED":
+                if log is not None:
+                    pn, pe, pd = self.v.airframe.read_position_velocity()[:3]
+                    log.pos_err_m.append(math.sqrt((m.x - pn) ** 2 + (m.y - pe) ** 2
+                                                   + (m.z - pd) ** 2))
+            elif kind == "GPS_RAW_INT":
+                self.gps_eph_sent.append(m.eph)
+                if log is not None:
+                    log.eph_m.append(m.eph / 100.0)
+            elif kind == "HEARTBEAT":
+                self.heartbeat = m
+        return msgs
+
+    def command(self, command: int, *params: float) -> Any:
+        """Send COMMAND_LONG, let the endpoint handle it now; raise unless ACCEPTED."""
+        name = mavlink.enums["MAV_CMD"][command].name if command in mavlink.enums["MAV_CMD"] \
+            else str(command)
+        self.mav.command(command, *params)
+        self.endpoint.poll(self.sim.time_s)
+        msgs = self._receive()
+        acks = [m for m in msgs if m.get_type() == "COMMAND_ACK" and m.command == command]
+        if not acks:
+            raise RuntimeError(f"{name}: no COMMAND_ACK")
+        result = acks[-1].result
+        if result != mavlink.MAV_RESULT_ACCEPTED:
+            res_name = mavlink.enums["MAV_RESULT"][result].name
+            said = [m.text for m in msgs if m.get_type() == "STATUSTEXT"]
+            raise RuntimeError(f"{name} refused: {res_name}" + (f" ({'; '.join(said)})"
+                                                                if said else ""))
+        return msgs
+
+    def mode(self) -> tuple[bool, str]:
+        """(armed, PX4 mode name) from a HEARTBEAT asked for now (REQUEST_MESSAGE)."""
+        self.command(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_HEARTBEAT)
+        hb = self.heartbeat
+        armed = bool(hb.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+        return armed, mavutil.interpret_px4_mode(hb.base_mode, hb.custom_mode)
 
     def fly(self, seconds: float, setpoint: Callable[[float], PositionTarget] | None = None,
             trace: Trace | None = None, sp_values: Callable[[float], tuple[float, ...]]
-            | None = None) -> None:
-        """Run for ``seconds``; stream setpoint(t_rel) at SETPOINT_HZ and record a trace."""
-        sim, af = self.sim, self.v.airframe
+            | None = None, estimates: EstimateLog | None = None) -> None:
+        """Run for ``seconds``; stream setpoint(t_rel) at SETPOINT_HZ and record a trace (and
+        the telemetry against truth into ``estimates``)."""
+        sim, af, ep, mav = self.sim, self.v.airframe, self.endpoint, self.mav
         n = int(round(seconds * sim.physics_hz))
         t0 = sim.time_s
+        self._log = estimates
+        rejected0 = ep.rejected.counts.get("bad_setpoint", 0)
         for i in range(n):
+            now = sim.time_s
             if i % self._every == 0:
-                t_rel = sim.time_s - t0
+                t_rel = now - t0
                 if setpoint is not None:
-                    res = self.cmd.set_position_target(setpoint(t_rel), sim.time_s)
-                    if not res.accepted:
-                        raise RuntimeError(f"setpoint refused: {res.reason}")
+                    mav.setpoint(setpoint(t_rel), int(now * 1000))
                 if trace is not None:
                     pn, pe, pd, vn, ve, vd = af.read_position_velocity()
                     trace.t.append(t_rel)
@@ -142,7 +216,15 @@ class ScriptedClient:
                     trace.yaw.append(wrap_pi(af.read_euler()[2]))
                     if sp_values is not None:
                         trace.sp.append(sp_values(t_rel))
+            if i % self._poll_every == 0:
+                ep.poll(now)
+                if now >= ep.next_telemetry_s:
+                    ep.send_telemetry(now)
+                self._receive()
+                if ep.rejected.counts.get("bad_setpoint", 0) != rejected0:
+                    raise RuntimeError(f"setpoint refused at t={now:.3f} s")
             sim.step()
+        self._log = None
         crash = self.v.airframe.crashed
         if crash:
             raise RuntimeError(f"vehicle crashed during validation: {crash}")
@@ -207,56 +289,97 @@ def _fdm_only_rtf(seconds: float, esc: float) -> float:
 def _autopilot_rtf(seconds: float) -> float:
     """Real-time factor of one F450 with its autopilot holding a hover (no client)."""
     sim = LockstepSim()
-    v = sim.add_vehicle(AirframeConfig())
+    cfg = AirframeConfig()
+    v = sim.add_vehicle(cfg)
     client = ScriptedClient(sim, v)
     client.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
-    client.command(mavlink.MAV_CMD_NAV_TAKEOFF, *([math.nan] * 6), v.commander.origin.alt_m + 10)
+    client.command(mavlink.MAV_CMD_NAV_TAKEOFF, *([math.nan] * 6), cfg.origin.alt_m + 10)
     sim.run(8.0)
     t = time.perf_counter()
     sim.run(seconds)
     return seconds / (time.perf_counter() - t)
 
 
+def _rms(x: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(np.square(x))))
+
+
+@dataclass
+class Validation:
+    """One validation flight: its figures and the client that flew it."""
+
+    figures: dict[str, object]
+    client: ScriptedClient
+
+
 def validate_flight(plot_dir: Path | None = None,
                     wind_ned_m_s: tuple[float, float, float] = (0.0, 0.0, 0.0),
-                    turbulence_severity: int = 0, seed: int = 0) -> dict[str, object]:
+                    turbulence_severity: int = 0, seed: int = 0, sensors: str = "ideal",
+                    hover_s: float = 30.0) -> dict[str, object]:
     """Fly every manoeuvre; return the figures (and write plots when asked).
 
     With wind and turbulence (JSBSim's atmosphere) the same manoeuvres measure disturbance
-    rejection; the acceptance bounds are stated for still air.
+    rejection; the acceptance bounds are stated for still air. ``sensors`` is the vehicle's
+    sensor profile (``LockstepSim.add_vehicle``); ``hover_s`` the length of the OFFBOARD
+    position-hold hover the hover figures come from, s (> 0).
     """
+    return fly_validation(plot_dir, wind_ned_m_s, turbulence_severity, seed, sensors,
+                          hover_s).figures
+
+
+def fly_validation(plot_dir: Path | None = None,
+                   wind_ned_m_s: tuple[float, float, float] = (0.0, 0.0, 0.0),
+                   turbulence_severity: int = 0, seed: int = 0, sensors: str = "ideal",
+                   hover_s: float = 30.0) -> Validation:
+    """``validate_flight``, also returning the client (its endpoint's counters, telemetry)."""
+    if not (math.isfinite(hover_s) and hover_s > 0.0):
+        raise ValueError(f"hover_s must be > 0 s, got {hover_s}")
     wall0 = time.perf_counter()
     sim = LockstepSim(seed=seed)
-    v = sim.add_vehicle(AirframeConfig(wind_ned_m_s=wind_ned_m_s,
-                                       turbulence_severity=turbulence_severity,
-                                       turbulence_seed=seed))
+    cfg = AirframeConfig(wind_ned_m_s=wind_ned_m_s, turbulence_severity=turbulence_severity,
+                         turbulence_seed=seed)
+    v = sim.add_vehicle(cfg, sensors=sensors)
     c = ScriptedClient(sim, v)
-    origin_alt = v.commander.origin.alt_m
+    origin_alt = cfg.origin.alt_m  # the field's altitude AMSL, known to the operator
     alt = 10.0
     out: dict[str, object] = {"fdm": "jsbsim:F450", "physics_hz": sim.physics_hz,
                               "position_hz": sim.position_hz,
                               "wind_ned_m_s": list(wind_ned_m_s),
-                              "turbulence_severity": turbulence_severity}
+                              "turbulence_severity": turbulence_severity,
+                              "sensors": sensors}
     plots: dict[str, tuple[Trace, str]] = {}
 
-    # Takeoff to 10 m, then OFFBOARD position hold for 30 s.
-    sim.run(0.5)
+    # Takeoff to 10 m, then OFFBOARD position hold (30 s by default).
+    c.fly(0.5)
     c.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
     c.command(mavlink.MAV_CMD_NAV_TAKEOFF, *([math.nan] * 6), origin_alt + alt)
     takeoff = Trace()
     c.fly(15.0, trace=takeoff)
-    if v.commander.nav_state is not NavState.AUTO_LOITER:
-        raise RuntimeError(f"takeoff did not finish: {v.commander.nav_state}")
+    _, mode = c.mode()
+    if mode != "LOITER":
+        raise RuntimeError(f"takeoff did not finish: {mode}")
     hold = PositionTarget.position_ned(0.0, 0.0, -alt, yaw=0.0)
     c.fly(1.0, lambda t: hold)
     c.command(mavlink.MAV_CMD_DO_SET_MODE, 1.0, 6.0, 0.0)
     c.fly(5.0, lambda t: hold)
     hover = Trace()
-    c.fly(30.0, lambda t: hold, hover)
+    est = EstimateLog()
+    c.fly(hover_s, lambda t: hold, hover, estimates=est)
     _, pos, _, _ = hover.arrays()
     out["hover_alt_err_max_m"] = float(np.max(np.abs(pos[:, 2] + alt)))
     out["hover_drift_max_m"] = float(np.max(np.hypot(pos[:, 0] - pos[0, 0], pos[:, 1] - pos[0, 1])))
     out["hover_esc_mean"] = float(np.mean(v.airframe.motor_commands))
+    horiz = np.hypot(pos[:, 0] - hold.x, pos[:, 1] - hold.y)
+    true_alt = -pos[:, 2]
+    out["hover_alt_p2p_m"] = float(np.max(true_alt) - np.min(true_alt))
+    out["hover_horiz_rms_m"] = _rms(horiz)
+    out["hover_horiz_max_m"] = float(np.max(horiz))
+    out["hover_vert_rms_m"] = _rms(true_alt - alt)
+    if not est.pos_err_m or not est.eph_m:
+        raise RuntimeError(f"no LOCAL_POSITION_NED / GPS_RAW_INT in the {hover_s:g} s hover "
+                           f"({len(est.pos_err_m)} / {len(est.eph_m)} received)")
+    out["estimate_pos_err_rms_m"] = _rms(np.array(est.pos_err_m))
+    out["reported_eph_m"] = math.fsum(est.eph_m) / len(est.eph_m)
     plots["hover"] = (hover, "alt")
 
     # Forward velocity step 0 -> 2 m/s (LOCAL_NED velocity, yaw 0 = north = forward).
@@ -349,11 +472,13 @@ def validate_flight(plot_dir: Path | None = None,
     # Land and auto-disarm.
     c.command(mavlink.MAV_CMD_NAV_LAND)
     landing = Trace()
+    armed = True
     for _ in range(60):
         c.fly(1.0, trace=landing)
-        if not v.commander.armed:
+        armed, _ = c.mode()
+        if not armed:
             break
-    out["landed_and_disarmed"] = not v.commander.armed
+    out["landed_and_disarmed"] = not armed
     out["sim_time_s"] = sim.time_s
     out["validation_wall_s"] = time.perf_counter() - wall0
 
@@ -366,7 +491,7 @@ def validate_flight(plot_dir: Path | None = None,
 
     if plot_dir is not None:
         _plot(plot_dir, plots, out)
-    return out
+    return Validation(out, c)
 
 
 def _plot(plot_dir: Path, plots: dict[str, tuple[Trace, str]], out: dict[str, object]) -> None:

@@ -76,9 +76,15 @@ class LockstepSim:
         params: dict[str, float] | None = None,
         sysid: int | None = None,
         airborne: bool = False,
+        sensors: str = "ideal",
     ) -> Vehicle:
         """Add an F450 at the configured start: on its gear, or with ``airborne`` (and
-        ``start_alt_m`` > 0) already flying and holding position there."""
+        ``start_alt_m`` > 0) already flying and holding position there.
+
+        ``sensors`` names the sensor profile its navigation sees; only ``"ideal"`` (truth)
+        exists so far (provisional: the other profiles are being built)."""
+        if sensors != "ideal":
+            raise ValueError(f"sensor profile {sensors!r} not available (have: 'ideal')")
         if self.steps:
             raise RuntimeError("vehicles must be added before the first step")
         cfg = replace(config or AirframeConfig(), physics_hz=self.physics_hz)
