@@ -310,6 +310,8 @@ class Validation:
 
     figures: dict[str, object]
     client: ScriptedClient
+    hover_estimates: EstimateLog
+    """The telemetry logged over the OFFBOARD position-hold hover."""
 
 
 def validate_flight(plot_dir: Path | None = None,
@@ -491,7 +493,7 @@ def fly_validation(plot_dir: Path | None = None,
 
     if plot_dir is not None:
         _plot(plot_dir, plots, out)
-    return Validation(out, c)
+    return Validation(out, c, est)
 
 
 def _plot(plot_dir: Path, plots: dict[str, tuple[Trace, str]], out: dict[str, object]) -> None:
