@@ -733,9 +733,9 @@ def main_evaluate(argv: Sequence[str] | None, make_env: EnvFactory) -> int:
         result = evaluate(agent, env, args.episodes, seed, outcomes, args.max_steps)
     finally:
         env.close()
+    flown = getattr(env.unwrapped, "scenario", None)
     result = {"checkpoint": str(path), "scenario": scenario,
-              "sensors": env.unwrapped.scenario.sensors.name,  # type: ignore[attr-defined]
-              **result}
+              "sensors": flown.sensors.name if flown is not None else None, **result}
     if not args.json:
         t = result["time_to_catch_s"]
         print(

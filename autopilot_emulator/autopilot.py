@@ -253,8 +253,17 @@ class Autopilot:
     def begin_tick(self, io: VehicleIO) -> bool:
         """The outer step now (a position-loop tick is due), for a caller that runs the inner
         loop of the coming frames itself (``LockstepSim.advance``) and then calls
-        ``end_frames``; True when it ran compiled."""
-        return self._outer(io)
+        ``end_frames``; True when it ran compiled, or (a vehicle on sensors, whose ticks are
+        all Python) when it changed nothing a poller must see: no mode, arming, landed,
+        crash or failsafe change and no STATUSTEXT queued, as a compiled tick would."""
+        if self.estimator is None:
+            return self._outer(io)
+        cmd = self.commander
+        before = (cmd.nav_state, cmd.armed, cmd.landed, cmd.crashed, cmd.failsafe,
+                  len(cmd.statustext), self._fixed_esc)
+        self._outer(io)
+        return before == (cmd.nav_state, cmd.armed, cmd.landed, cmd.crashed, cmd.failsafe,
+                          len(cmd.statustext), self._fixed_esc)
 
     def end_frames(self, frames: int) -> None:
         self._tick += frames

@@ -38,6 +38,7 @@ from filterpy.kalman import KalmanFilter
 from autopilot_emulator.params import Parameters
 
 GRAVITY_M_S2 = 9.80665
+TWO_PI = 2.0 * math.pi
 FUSION_HZ = 5.0
 """Slowest rate of the covariance prediction and measurement fusion, Hz: a fusion runs at each
 GPS sample (5-10 Hz), and without GPS at this rate for the barometer and the magnetometer.
@@ -93,14 +94,16 @@ class NavigationEstimator:
         self.status = EstimatorStatus()
         self._ticks = 0
         self._since_fusion = 0
-        self._history: deque[tuple[float, float, float, float, float, float]] = deque()
+        self._history: deque[tuple[float, float, float, float, float, float]] = deque(maxlen=1)
         self._gps: tuple[float, tuple[float, ...]] | None = None
         self._baro_sum = 0.0
         self._baro_n = 0
         self._mag: tuple[float, float, float] | None = None
         self._pv = params.values
+        self._configure()
+        params.subscribe(self._configure)
         self._fq: dict[tuple[float, float, float], tuple[np.ndarray, np.ndarray]] = {}
-        self._h: dict[tuple[int, ...], np.ndarray] = {}
+        self._h: dict[tuple[float, ...], tuple[np.ndarray, np.ndarray]] = {}
 
     # -- the tick -----------------------------------------------------------------------------
     def step(self, now: float, sensors: object, roll: float, pitch: float) -> None:
@@ -119,38 +122,38 @@ class NavigationEstimator:
         cr, sr = math.cos(roll), math.sin(roll)
         cp, sp = math.cos(pitch), math.sin(pitch)
         # Heading: integrate the gyro's yaw rate (Euler kinematics), less its bias estimate.
-        gx, gy, gz = s.gyro  # type: ignore[attr-defined]
-        yaw_rate = (gy * sr + (gz - self.gyro_bias_z) * cr) / cp
-        yaw = self.yaw + yaw_rate * dt
-        self.yaw = math.atan2(math.sin(yaw), math.cos(yaw))
+        _, gy, gz = s.gyro  # type: ignore[attr-defined]
+        yaw = self.yaw + (gy * sr + (gz - self.gyro_bias_z) * cr) / cp * dt
+        if yaw > math.pi:
+            yaw -= TWO_PI
+        elif yaw < -math.pi:
+            yaw += TWO_PI
+        self.yaw = yaw
         py = self._pyaw
-        prm = self._pv
-        q_gyr = prm["EKF2_GYR_NOISE"] ** 2 * dt * dt
-        py[0] += -2.0 * dt * py[1] + dt * dt * py[2] + q_gyr
-        py[1] += -dt * py[2]
-        py[2] += (prm["EKF2_GYR_B_NOISE"] * dt) ** 2
+        p01, p11 = py[1], py[2]
+        py[0] += -2.0 * dt * p01 + dt * dt * p11 + self._q_yaw
+        py[1] = p01 - dt * p11
+        py[2] = p11 + self._q_gyro_bias
         # Position and velocity: integrate the bias-corrected delta velocity in NED.
-        cy, sy = math.cos(self.yaw), math.sin(self.yaw)
+        cy, sy = math.cos(yaw), math.sin(yaw)
         b = self.acc_bias
         dx, dy, dz = s.dvel_body  # type: ignore[attr-defined]
         dx -= b[0] * dt
         dy -= b[1] * dt
         dz -= b[2] * dt
-        dvn = cp * cy * dx + (sr * sp * cy - cr * sy) * dy + (cr * sp * cy + sr * sy) * dz
-        dve = cp * sy * dx + (sr * sp * sy + cr * cy) * dy + (cr * sp * sy - sr * cy) * dz
-        dvd = -sp * dx + sr * cp * dy + cr * cp * dz + GRAVITY_M_S2 * dt
+        spcy, spsy = sp * cy, sp * sy
+        dvn = cp * cy * dx + (sr * spcy - cr * sy) * dy + (cr * spcy + sr * sy) * dz
+        dve = cp * sy * dx + (sr * spsy + cr * cy) * dy + (cr * spsy - sr * cy) * dz
+        dvd = -sp * dx + sr * cp * dy + cr * cp * dz + self._g_dt
         p, v = self.pos, self.vel
-        p[0] += (v[0] + 0.5 * dvn) * dt
-        p[1] += (v[1] + 0.5 * dve) * dt
-        p[2] += (v[2] + 0.5 * dvd) * dt
-        v[0] += dvn
-        v[1] += dve
-        v[2] += dvd
-        hist = self._history
-        hist.append((p[0], p[1], p[2], v[0], v[1], v[2]))
-        keep = int(prm["EKF2_GPS_DELAY"] * 1e-3 / dt + 0.5) + 1
-        while len(hist) > keep:
-            hist.popleft()
+        half_dt = 0.5 * dt
+        p0 = p[0] + (v[0] + v[0] + dvn) * half_dt
+        p1 = p[1] + (v[1] + v[1] + dve) * half_dt
+        p2 = p[2] + (v[2] + v[2] + dvd) * half_dt
+        v0, v1, v2 = v[0] + dvn, v[1] + dve, v[2] + dvd
+        p[0], p[1], p[2] = p0, p1, p2
+        v[0], v[1], v[2] = v0, v1, v2
+        self._history.append((p0, p1, p2, v0, v1, v2))
         # Measurements wait for the fusion step.
         if gps is not None:
             self._gps = (s.gps_time_s, gps)  # type: ignore[attr-defined]
@@ -164,9 +167,20 @@ class NavigationEstimator:
         if gps is not None or self._since_fusion >= self._fuse_every:
             self._fuse(now, roll, pitch)
         st = self.status
-        noaid = prm["EKF2_NOAID_TOUT"] * 1e-6
+        noaid = self._noaid_s
         st.horizontal_valid = now - st.last_gps_fusion_s <= noaid
         st.vertical_valid = now - st.last_height_fusion_s <= noaid
+
+    def _configure(self, name: str = "", value: float = 0.0) -> None:
+        """Per-tick constants from the parameters (again at every parameter change)."""
+        prm, dt = self._pv, self.tick_s
+        self._q_yaw = (prm["EKF2_GYR_NOISE"] * dt) ** 2
+        self._q_gyro_bias = (prm["EKF2_GYR_B_NOISE"] * dt) ** 2
+        self._noaid_s = prm["EKF2_NOAID_TOUT"] * 1e-6
+        self._g_dt = GRAVITY_M_S2 * dt
+        keep = int(prm["EKF2_GPS_DELAY"] * 1e-3 / dt + 0.5) + 1
+        if self._history.maxlen != keep:
+            self._history = deque(self._history, maxlen=keep)
 
     def _initialise(self, now: float, gps: tuple[float, ...], baro: float,
                     mag: tuple[float, float, float], roll: float, pitch: float) -> None:
@@ -261,9 +275,9 @@ class NavigationEstimator:
                 st.baro_rejected += 1
         self._baro_sum, self._baro_n = 0.0, 0
         if rows:
-            H = self._selector(tuple(rows))
-            z = x[rows] + np.array(innov)
-            kf.update(z, np.diag(var), H)
+            H, R = self._selector(tuple(rows), tuple(var))
+            z = H @ x + np.array(innov)
+            kf.update(z, R, H)
             x = kf.x
             lim = ACC_BIAS_LIMIT_M_S2
             xs = x.tolist()
@@ -295,21 +309,26 @@ class NavigationEstimator:
             cached = self._fq[key] = (F, Q)
         return cached
 
-    def _selector(self, rows: tuple[int, ...]) -> np.ndarray:
-        """The measurement matrix picking ``rows`` of the state (kept per row set)."""
-        H = self._h.get(rows)
-        if H is None:
-            H = self._h[rows] = np.zeros((len(rows), 9))
+    def _selector(self, rows: tuple[int, ...], var: tuple[float, ...]
+                  ) -> tuple[np.ndarray, np.ndarray]:
+        """The measurement matrix picking ``rows`` of the state and the noise matrix of
+        variances ``var`` (kept per row set and variances)."""
+        key = rows + var
+        found = self._h.get(key)
+        if found is None:
+            H = np.zeros((len(rows), 9))
             H[np.arange(len(rows)), list(rows)] = 1.0
-        return H
+            found = self._h[key] = (H, np.diag(var))
+        return found
 
     def _shift_history(self, x: list[float]) -> None:
         """After a correction, shift every kept past state by the correction made now, so the
         next delayed innovation is not counted twice."""
         last = self._history[-1]
         dp = [x[i] - last[i] for i in range(6)]
-        self._history = deque((h[0] + dp[0], h[1] + dp[1], h[2] + dp[2], h[3] + dp[3],
-                               h[4] + dp[4], h[5] + dp[5]) for h in self._history)
+        self._history = deque(((h[0] + dp[0], h[1] + dp[1], h[2] + dp[2], h[3] + dp[3],
+                                h[4] + dp[4], h[5] + dp[5]) for h in self._history),
+                              maxlen=self._history.maxlen)
 
     def _fuse_heading(self, roll: float, pitch: float) -> None:
         mag = self._mag
