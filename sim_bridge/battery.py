@@ -28,7 +28,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Protocol
+from typing import NamedTuple, Protocol
 
 MOTOR_CURRENT_FIT = (-0.4073, 9.6716, 21.6940)
 """(c1, c2, c3) of one motor's battery current ``I(u) = u (c1 + u (c2 + u c3))``, A, clamped at
@@ -95,9 +95,9 @@ class BatteryConfig:
                    start_soc, values["SIM_BAT_DRAIN"], values["SIM_BAT_MIN_PCT"] / 100.0)
 
 
-@dataclass(frozen=True, slots=True)
-class BatteryReading:
-    """What a power module with a fuel gauge reports."""
+class BatteryReading(NamedTuple):
+    """What a power module with a fuel gauge reports (a named tuple: read at every
+    position-loop tick, it is made several times faster than a frozen dataclass)."""
 
     voltage_v: float
     """Pack voltage under the present load, V."""
@@ -163,20 +163,21 @@ class Battery:
 
     def open_circuit_v(self) -> float:
         """Pack voltage at rest, V (PX4's linear cell model)."""
-        c = self.config
-        return c.n_cells * (c.v_empty + self.soc * (c.v_charged - c.v_empty))
+        return self.voltage_v(0.0)
 
     def voltage_v(self, current_a: float) -> float:
         """Pack voltage while ``current_a`` flows, V."""
         c = self.config
-        return self.open_circuit_v() - current_a * c.r_internal_ohm * c.n_cells
+        soc = self.soc
+        return (c.n_cells * (c.v_empty + soc * (c.v_charged - c.v_empty))
+                - current_a * c.r_internal_ohm * c.n_cells)
 
     def read(self, u: tuple[float, float, float, float]) -> BatteryReading:
         """The power module's reading with the motors at these ESC commands."""
         i = self.frame_current_a(u)
         c = self.config
-        return BatteryReading(self.voltage_v(i), i, self.discharged_mah, self.soc, c.n_cells,
-                              c.capacity_mah)
+        return BatteryReading(self.voltage_v(i), i, self.drawn_as / AMP_SECONDS_PER_MAH,
+                              self.soc, c.n_cells, c.capacity_mah)
 
     def drawn_at(self, remaining: float) -> float:
         """The counter value (A s) at which the state of charge reaches ``remaining``, a little
