@@ -88,15 +88,27 @@ def test_motor_current_fit_reproduces_the_probe() -> None:
     assert bat.frame_current_a((0.02, 0.0, 0.0, 0.0)) == AVIONICS_CURRENT_A  # clamped at 0
 
 
+Trace = list[tuple[float, ...]]
+Texts = list[tuple[float, str]]
+
+
 def _mission(inner_loop: str, mode: str, counts: dict[str, int] | None = None
-             ) -> tuple[list[tuple[float, ...]], Flight]:
+             ) -> tuple[Trace, Texts, Flight]:
     """Take-off, OFFBOARD velocity steps (the low-battery warning falls in them), LOITER and a
-    landing; the battery counter, SoC and ESC commands after every 0.1 s. ``mode``: ``step``
+    landing; the battery counter, SoC and ESC commands after every 0.1 s, and each
+    STATUSTEXT with the time of the tick that said it. ``mode``: ``step``
     (LockstepSim.step every frame), ``advance`` (C stretches, OFFBOARD ticks in Python) or
     ``fast`` (C stretches with compiled OFFBOARD ticks)."""
     f = _flight(soc=0.1565, inner_loop=inner_loop)
     f.sim.fast_ticks = mode == "fast"
     ap = f.v.autopilot
+    say = f.cmd._say
+
+    def timed_say(severity: int, text: str) -> None:
+        texts_at.append((f.cmd._now, text))
+        say(severity, text)
+
+    f.cmd._say = timed_say  # type: ignore[method-assign]
     if counts is not None:
         fast_end = ap.fast_end
 
@@ -106,8 +118,8 @@ def _mission(inner_loop: str, mode: str, counts: dict[str, int] | None = None
             return ticks
 
         ap.fast_end = counted_end  # type: ignore[method-assign]
-    trace: list[tuple[float, ...]] = []
-    texts_at: list[tuple[float, str]] = []
+    trace: Trace = []
+    texts_at: Texts = []
 
     def run(seconds: float) -> None:
         for _ in range(int(round(seconds / 0.1))):
@@ -116,8 +128,6 @@ def _mission(inner_loop: str, mode: str, counts: dict[str, int] | None = None
                     f.sim.step()
             else:
                 f.sim.advance(25)
-            n = len(texts_at)
-            texts_at.extend((f.now, t) for _, t in f.cmd.statustext[n:])
             trace.append((f.v.battery.drawn_as, f.v.battery.soc, *f.v.airframe.motor_commands))
 
     assert f.command(ARM, 1.0).accepted
@@ -135,20 +145,20 @@ def _mission(inner_loop: str, mode: str, counts: dict[str, int] | None = None
     run(2.0)
     assert f.command(LAND).accepted
     run(25.0)
-    trace.append(tuple(t for _, t in texts_at))  # type: ignore[arg-type]
-    return trace + [tuple(x for x, _ in texts_at)], f
+    return trace, texts_at, f
 
 
 @needs_compiler
 def test_charge_drawn_is_the_same_to_the_bit_on_every_path() -> None:
-    reference, fr = _mission("python", "step")
+    reference, ref_texts, fr = _mission("python", "step")
     assert fr.v.battery.drawn_as > 400.0  # A s: the mission drew real charge
-    low = [t for t in reference[-2] if str(t).startswith("Low battery level!")]
+    low = [t for _, t in ref_texts if t.startswith("Low battery level!")]
     assert len(low) == 1  # the warning fell in the mission...
     assert fr.cmd.landed and not fr.cmd.armed  # ...and the landing was flown to the end
     for inner_loop, mode in (("compiled", "step"), ("compiled", "advance"),
                              ("compiled", "fast")):
-        got, _ = _mission(inner_loop, mode)
+        got, got_texts, _ = _mission(inner_loop, mode)
+        assert got_texts == ref_texts
         assert len(got) == len(reference)
         for k, (a, b) in enumerate(zip(got, reference, strict=True)):
             assert a == b, f"{inner_loop}/{mode}, sample {k}: {a} != {b}"
@@ -157,15 +167,13 @@ def test_charge_drawn_is_the_same_to_the_bit_on_every_path() -> None:
 @needs_compiler
 def test_the_low_battery_warning_comes_at_the_same_tick_with_compiled_offboard_ticks() -> None:
     """...and in OFFBOARD, where the compiled tick must hand the crossing to the Python
-    tick: same text, same time."""
-    ref, _ = _mission("compiled", "advance")
+    tick: same text, same tick."""
+    _, ref_texts, _ = _mission("compiled", "advance")
     counts: dict[str, int] = {}
-    got, f = _mission("compiled", "fast", counts)
+    _, got_texts, _ = _mission("compiled", "fast", counts)
     assert counts["fast"] > 300  # most of the 9 s of OFFBOARD flown by compiled ticks
-    when_ref = [w for w, t in zip(ref[-1], ref[-2], strict=True)
-                if str(t).startswith("Low battery")]
-    when_got = [w for w, t in zip(got[-1], got[-2], strict=True)
-                if str(t).startswith("Low battery")]
+    when_ref = [w for w, t in ref_texts if t.startswith("Low battery")]
+    when_got = [w for w, t in got_texts if t.startswith("Low battery")]
     assert when_got == when_ref and len(when_ref) == 1
     # The warning came while in OFFBOARD (after the 8.3 s take-off, before 17.3 s).
     assert 8.5 < when_ref[0] < 17.3
@@ -306,3 +314,38 @@ def test_bad_battery_parameters_are_refused() -> None:
         BatteryConfig(capacity_mah=0.0)
     with pytest.raises(ValueError, match=r"start_soc must be in \[0, 1\]"):
         LockstepSim().add_vehicle(battery_soc=1.5)
+
+
+def test_critical_battery_over_mavlink_statustext_mode_and_charge_state() -> None:
+    """A GCS sees the critical level: STATUSTEXT, BATTERY_STATUS charge_state CRITICAL, and
+    the HEARTBEAT in Hold, then RTL (COM_LOW_BAT_ACT 3, COM_FAIL_ACT_T 5 s)."""
+    from pymavlink import mavutil
+
+    from autopilot_emulator.mavlink_client import MavClient
+    from autopilot_emulator.mavlink_endpoint import MemoryLink
+    from sim_bridge.bridge import SimLoop
+    from tests.mavlink_helpers import texts
+
+    sim = LockstepSim()
+    sim.add_vehicle(params={"COM_LOW_BAT_ACT": 3}, battery_soc=0.08)
+    loop = SimLoop(sim)
+    mem = MemoryLink()
+    loop.endpoint(1).add_link(mem.vehicle, "gcs")
+    client = MavClient(mem.client)
+    client.command(ARM, 1.0)
+    client.takeoff()
+    msgs: list = []
+    for _ in range(30):
+        loop.run(1.0)
+        msgs += client.recv()
+    said = texts(msgs)
+    crit = [t for t in said if t.startswith("Critical battery level!")]
+    assert len(crit) == 1 and "Failsafe: battery critical, holding, RTL in 5 s" in said
+    assert "Failsafe: battery critical, switching to RTL" in said
+    modes = [mavutil.interpret_px4_mode(h.base_mode, h.custom_mode)
+             for h in of_type(msgs, "HEARTBEAT")]
+    seen = [m for k, m in enumerate(modes) if k == 0 or modes[k - 1] != m]
+    assert seen[-3:] == ["TAKEOFF", "LOITER", "RTL"]
+    states = [m.charge_state for m in of_type(msgs, "BATTERY_STATUS")]
+    assert states[0] == 2 and states[-1] == 3  # MAV_BATTERY_CHARGE_STATE LOW, then CRITICAL
+    assert of_type(msgs, "SYS_STATUS")[-1].battery_remaining in (6, 7)  # % (critical: < 7)
