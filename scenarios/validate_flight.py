@@ -120,6 +120,9 @@ class EstimateLog:
     """|LOCAL_POSITION_NED position - true position| (3D, m), one per LOCAL_POSITION_NED."""
     eph_m: list[float] = field(default_factory=list)
     """GPS_RAW_INT h_acc / 1000 (its eph field carries HDOP), m, one per GPS_RAW_INT."""
+    test_ratio: list[float] = field(default_factory=list)
+    """The largest innovation test ratio (velocity, horizontal and vertical position) of
+    each ESTIMATOR_STATUS; > 1 means a measurement was rejected."""
 
 
 class ScriptedClient:
@@ -163,6 +166,9 @@ class ScriptedClient:
                 self.gps_eph_sent.append(m.h_acc)
                 if log is not None:
                     log.eph_m.append(m.h_acc / 1000.0)
+            elif kind == "ESTIMATOR_STATUS":
+                if log is not None:
+                    log.test_ratio.append(max(m.vel_ratio, m.pos_horiz_ratio, m.pos_vert_ratio))
             elif kind == "HEARTBEAT":
                 self.heartbeat = m
         return msgs
@@ -382,6 +388,7 @@ def fly_validation(plot_dir: Path | None = None,
                            f"({len(est.pos_err_m)} / {len(est.eph_m)} received)")
     out["estimate_pos_err_rms_m"] = _rms(np.array(est.pos_err_m))
     out["reported_eph_m"] = math.fsum(est.eph_m) / len(est.eph_m)
+    out["innovation_test_ratio_max"] = max(est.test_ratio, default=0.0)
     plots["hover"] = (hover, "alt")
 
     # Forward velocity step 0 -> 2 m/s (LOCAL_NED velocity, yaw 0 = north = forward).

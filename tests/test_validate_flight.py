@@ -132,3 +132,14 @@ def test_cli_json_has_the_hover_keys(capsys):
     for key in HOVER_KEYS:
         assert isinstance(out[key], float), key
     assert out["reported_eph_m"] == 0.01
+
+
+def test_gps_profile_figures_tell_the_estimate_from_the_truth():
+    out = fly_validation(hover_s=5.0, sensors="gps").figures
+    assert out["sensors"] == "gps"
+    # The vehicle reports what its estimator knows: decimetres off the truth, the receiver's
+    # accuracy (its error RMS) as eph, every innovation inside its gate.
+    assert 0.05 < out["estimate_pos_err_rms_m"] < 2.0
+    assert out["reported_eph_m"] == pytest.approx(0.64)
+    assert 0.0 < out["innovation_test_ratio_max"] < 1.0
+    assert out["landed_and_disarmed"] is True
