@@ -334,6 +334,16 @@ class F450Airframe:
         self.steps += 1
         self.time_s = self.steps * self.dt
 
+    def set_wind(self, north_m_s: float, east_m_s: float, down_m_s: float) -> None:
+        """Change the steady wind (the air's velocity, NED, m/s) from the next frame on."""
+        w = (north_m_s, east_m_s, down_m_s)
+        if not all(math.isfinite(x) and abs(x) <= 30.0 for x in w):
+            raise ValueError(f"wind {w} must be finite and within 30 m/s")
+        fdm = self.fdm
+        fdm["atmosphere/wind-north-fps"] = north_m_s * M_TO_FT
+        fdm["atmosphere/wind-east-fps"] = east_m_s * M_TO_FT
+        fdm["atmosphere/wind-down-fps"] = down_m_s * M_TO_FT
+
     def fail_motor(self, index: int, failed: bool = True) -> None:
         """Stop motor ``index`` (0-3, the module docstring's order): its ESC input then stays
         at 0 whatever is commanded (a failed ESC or motor); ``failed=False`` repairs it."""

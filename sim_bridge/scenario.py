@@ -23,6 +23,8 @@ Schema (all positions NED metres; ``start`` = [north, east, altitude above groun
     [[fault]]            at_s, unit ("gps" | "baro" | "mag" | "accel" | "gyro" | "motor"),
                          type (PX4 FAILURE_TYPE name: "off", "stuck", "garbage", ...),
                          instance (motors 1-4, 0 all): injected into the learner at at_s
+    [[gust]]             at_s, duration_s, north_m_s, east_m_s, down_m_s: the wind steps to
+                         the steady [wind] plus this for duration_s, for every drone
     [[drone]]            role ("target" | "random" | "obstacle"), start, yaw_deg,
                          behaviour ("hover" | "random_walk" | "constant_altitude" | "path"),
                          region = [[x0, x1], [y0, y1]], step_m, speed_m_s, heading_deg,
@@ -110,6 +112,22 @@ class FaultSpec:
 
 
 @dataclass(frozen=True)
+class GustSpec:
+    """A gust: the wind of every drone steps to the steady wind plus this for a while."""
+
+    at_s: float = 0.0
+    """Start, s from the episode start."""
+    duration_s: float = 1.0
+    """How long it blows, s."""
+    north_m_s: float = 0.0
+    """Added wind towards north, m/s."""
+    east_m_s: float = 0.0
+    """Added wind towards east, m/s."""
+    down_m_s: float = 0.0
+    """Added wind downwards, m/s."""
+
+
+@dataclass(frozen=True)
 class Scenario:
     """A complete scenario."""
 
@@ -128,6 +146,8 @@ class Scenario:
     """The learner's sensors (``ideal``: it flies on truth, as the thesis' AirSim did)."""
     faults: tuple[FaultSpec, ...] = ()
     """Faults injected into the learner, in time order."""
+    gusts: tuple[GustSpec, ...] = ()
+    """Wind gusts, in time order."""
     source: str = "<builtin>"
     extra: dict[str, Any] = field(default_factory=dict)
     """Tables this module does not interpret: ``env`` (environment settings) and ``train``
@@ -146,7 +166,7 @@ HOVER = Scenario(name="hover", description="One F450 on the ground at the origin
 
 # -- loading -------------------------------------------------------------------------------
 TOP_KEYS = {"name", "description", "seed", "catch_radius_m", "geofence", "neighbourhood", "box",
-            "camera", "learner", "drone", "env", "train", "wind", "sensors", "fault"}
+            "camera", "learner", "drone", "env", "train", "wind", "sensors", "fault", "gust"}
 
 
 def load_scenario(path: str | Path) -> Scenario:
@@ -229,10 +249,21 @@ def parse_scenario(data: dict[str, Any], src: str) -> Scenario:
                                 "[sensors] profile other than ideal")
         faults.append(fault)
     faults.sort(key=lambda f: f.at_s)
+    gusts = []
+    for i, g in enumerate(_list_of_tables(data, "gust", src)):
+        gust = _dataclass_from(GustSpec, g, src, f"gust[{i}]")
+        if gust.at_s < 0 or gust.duration_s <= 0:
+            raise ScenarioError(f"{src}: key 'gust[{i}]': at_s must be >= 0 and duration_s > 0")
+        total = (wind.north_m_s + gust.north_m_s, wind.east_m_s + gust.east_m_s,
+                 wind.down_m_s + gust.down_m_s)
+        if max(abs(w) for w in total) > 30.0:
+            raise ScenarioError(f"{src}: key 'gust[{i}]': wind with the gust beyond 30 m/s")
+        gusts.append(gust)
+    gusts.sort(key=lambda g: g.at_s)
     return Scenario(name=name, description=desc, seed=seed, catch_radius_m=catch,
                     geofence=fence, layout=layout, boxes=tuple(boxes), camera=camera,
                     learner=learner, drones=drones, wind=wind, sensors=sensors,
-                    faults=tuple(faults), source=src,
+                    faults=tuple(faults), gusts=tuple(gusts), source=src,
                     extra={"env": data.get("env", {}), "train": data.get("train", {})})
 
 

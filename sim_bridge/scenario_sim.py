@@ -5,10 +5,11 @@ lockstep clock. This is what the environments and the real-time bridge step.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import numpy as np
 
-from sim_bridge.airframe import AirframeConfig
+from sim_bridge.airframe import AirframeConfig, F450Airframe
 from sim_bridge.camera import Frame, PinholeCamera
 from sim_bridge.events import Event, EventMonitor
 from sim_bridge.faults import FaultInjector
@@ -34,27 +35,51 @@ def _config(spec: DroneSpec, scenario: Scenario, seed: int, sysid: int) -> Airfr
                           turbulence_seed=seed * 1000 + sysid)
 
 
-class FaultSchedule:
-    """The scenario's ``[[fault]]`` entries, injected when the clock reaches each (stepped
-    with the traffic pilots: ``update(now)`` at every step, ``due(t)`` for the stretches)."""
+class EventSchedule:
+    """The scenario's timed events, ``[[fault]]`` injections into the learner and ``[[gust]]``
+    wind steps for every drone, each applied when the clock reaches it (stepped with the
+    traffic pilots: ``update(now)`` at every step, ``due(t)`` for the stretches)."""
 
-    def __init__(self, faults: tuple[FaultSpec, ...], injector: FaultInjector) -> None:
-        self.faults = list(faults)
-        self.injector = injector
+    def __init__(self, scenario: Scenario, injector: FaultInjector,
+                 airframes: list[F450Airframe]) -> None:
+        w = scenario.wind
+        base = (w.north_m_s, w.east_m_s, w.down_m_s)
+        events: list[tuple[float, int, Callable[[], str]]] = []
+        def inject(f: FaultSpec) -> Callable[[], str]:
+            return lambda: injector.inject(f.unit, f.type, f.instance)
+
+        for i, f in enumerate(scenario.faults):
+            events.append((f.at_s, i, inject(f)))
+
+        def set_wind(add: tuple[float, float, float], what: str) -> Callable[[], str]:
+            def apply() -> str:
+                for af in airframes:
+                    af.set_wind(base[0] + add[0], base[1] + add[1], base[2] + add[2])
+                return what
+            return apply
+
+        n = len(events)
+        for i, g in enumerate(scenario.gusts):
+            add = (g.north_m_s, g.east_m_s, g.down_m_s)
+            events.append((g.at_s, n + 2 * i, set_wind(add, f"gust {add} m/s")))
+            events.append((g.at_s + g.duration_s, n + 2 * i + 1,
+                           set_wind((0.0, 0.0, 0.0), "gust over")))
+        events.sort(key=lambda e: (e[0], e[1]))
+        self._events = events
         self.done: list[tuple[float, str]] = []
-        """(time, what was done) of every injection so far."""
+        """(time, what was done) of every event so far."""
 
     @property
     def pending(self) -> bool:
-        return bool(self.faults)
+        return bool(self._events)
 
     def due(self, t: float) -> bool:
-        return bool(self.faults) and t >= self.faults[0].at_s
+        return bool(self._events) and t >= self._events[0][0]
 
     def update(self, now: float) -> None:
-        while self.faults and now >= self.faults[0].at_s:
-            f = self.faults.pop(0)
-            self.done.append((now, self.injector.inject(f.unit, f.type, f.instance)))
+        while self._events and now >= self._events[0][0]:
+            _, _, apply = self._events.pop(0)
+            self.done.append((now, apply()))
 
 
 class ScenarioSim:
@@ -85,7 +110,8 @@ class ScenarioSim:
                 self.target = v
         self.camera = PinholeCamera(scenario.camera)
         self.monitor = EventMonitor(self.world)
-        self.schedule = FaultSchedule(scenario.faults, self.fault_injector)
+        self.schedule = EventSchedule(scenario, self.fault_injector,
+                                      [v.airframe for v in self.sim.vehicles])
 
     @classmethod
     def for_episode(cls, scenario: Scenario, seed: int) -> ScenarioSim:
@@ -118,7 +144,7 @@ class ScenarioSim:
         ``LockstepSim.advance``)."""
         sim = self.sim
         dt = sim.dt
-        traffic: list[TrafficPilot | FaultSchedule] = list(self.traffic)
+        traffic: list[TrafficPilot | EventSchedule] = list(self.traffic)
         if self.schedule.pending:
             traffic.append(self.schedule)
         done = 0

@@ -255,3 +255,21 @@ def test_zero_noise_sensors_give_an_estimate_on_the_truth() -> None:
     truth = v.airframe.read_position_velocity()
     assert max(abs(a - b) for a, b in zip(est, truth, strict=True)) < 0.02
     assert abs(ekf.yaw - math.remainder(v.airframe.read_euler()[2], 2 * math.pi)) < 0.01
+
+
+def test_scheduled_gust_pushes_the_drone_and_ends() -> None:
+    from sim_bridge.scenario_sim import ScenarioSim
+
+    sc = parse_scenario({"name": "s", "learner": {"start": [0.0, 0.0, 10.0]},
+                         "gust": [{"at_s": 1.0, "duration_s": 2.0, "east_m_s": 8.0}]}, "x.toml")
+    ss = ScenarioSim(sc)
+    ss.advance(int(1.0 * 250) - 1)
+    assert ss.learner.airframe.fdm["atmosphere/wind-east-fps"] == 0.0
+    ss.advance(int(1.5 * 250))
+    assert ss.learner.airframe.fdm["atmosphere/wind-east-fps"] == pytest.approx(8.0 / 0.3048)
+    assert ss.learner.airframe.read_position_velocity()[1] > 0.05  # blown east, holding
+    ss.advance(int(1.0 * 250))
+    assert ss.learner.airframe.fdm["atmosphere/wind-east-fps"] == 0.0
+    assert [what for _, what in ss.schedule.done] == ["gust (0.0, 8.0, 0.0) m/s", "gust over"]
+    with pytest.raises(ScenarioError, match=r"key 'gust\[0\]': wind with the gust beyond"):
+        parse_scenario({"name": "s", "gust": [{"north_m_s": 40.0}]}, "x.toml")
