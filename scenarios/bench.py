@@ -201,6 +201,31 @@ def bench(steps: int = 30, vector_steps: int = 20, only: list[str] | None = None
         env.close()
     envs = out["envs"]
     if "Counter3D" in envs and "Counter3D+sensors" in envs:
-        envs["Counter3D+sensors"]["ratio_to_Counter3D"] = (
-            envs["Counter3D+sensors"]["env_steps_per_s"] / envs["Counter3D"]["env_steps_per_s"])
+        with one_core():
+            envs["Counter3D+sensors"]["ratio_to_Counter3D"] = _interleaved_ratio(
+                BENCH_ENVS["Counter3D"], BENCH_ENVS["Counter3D+sensors"], steps)
     return out
+
+
+def _interleaved_ratio(row_a: tuple[str, ...], row_b: tuple[str, ...], steps: int) -> float:
+    """Steps per second of row_b over row_a, stepped in turn (one step of each, CPU time of
+    this process): both see the same machine load, unlike two measurements one after the
+    other on a shared machine."""
+    envs = [_make(r[0], r[1], r[2] if len(r) > 2 else None) for r in (row_a, row_b)]
+    rngs = [np.random.default_rng(1), np.random.default_rng(1)]
+    cpu = [0.0, 0.0]
+    try:
+        for env in envs:
+            env.reset(seed=1)
+            _run(env, 2, 0)
+        for _ in range(steps):
+            for i, env in enumerate(envs):
+                t = time.process_time()
+                _, _, term, trunc, _ = env.step(int(rngs[i].integers(env.action_space.n)))  # type: ignore[attr-defined]
+                if term or trunc:
+                    env.reset()
+                cpu[i] += time.process_time() - t
+    finally:
+        for env in envs:
+            env.close()
+    return cpu[0] / cpu[1]
