@@ -77,7 +77,7 @@ def _cmd_bridge(args: argparse.Namespace) -> int:
                        urls=tuple(args.mavlink or DEFAULT_URLS), tlog=args.tlog,
                        signing_key=key, seed=args.seed, resolver=resolve,
                        world_url=args.world, world_hz=args.world_hz,
-                       until_event=args.until_event)
+                       until_event=args.until_event, sensors=args.sensors)
     bridge = Bridge(cfg)
     stop = {"flag": False}
 
@@ -92,8 +92,9 @@ def _cmd_bridge(args: argparse.Namespace) -> int:
         print(f"bridge: {exc}", file=sys.stderr)
         bridge.close()
         return 2
-    print(f"counterdrone bridge: scenario {cfg.scenario}, speed x{cfg.speed:g}, vehicle "
-          f"sysid 1 compid 1{', signed' if key else ''}")
+    sensors = bridge.sensors.name if bridge.sensors is not None else "?"
+    print(f"counterdrone bridge: scenario {cfg.scenario}, sensors {sensors}, speed "
+          f"x{cfg.speed:g}, vehicle sysid 1 compid 1{', signed' if key else ''}")
     for line in lines:
         print(f"  {line}")
     if cfg.tlog is not None:
@@ -439,6 +440,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--world-hz", type=float, default=10.0, help="world-channel frame rate")
     p.add_argument("--until-event", action="store_true",
                    help="stop at the learner's first catch, collision or geofence event")
+    p.add_argument("--sensors", default=None, metavar="PROFILE",
+                   help="the learner's sensor profile (ideal, sih, gps, rtk; default: the "
+                   "scenario's, ideal for hover)")
     p.add_argument("--json", action="store_true", help="print one JSON summary as last line")
     p.set_defaults(func=_cmd_bridge)
 

@@ -14,6 +14,7 @@ epoch and the signing timestamp); everything it drives runs on simulated time.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections.abc import Callable
@@ -38,6 +39,7 @@ from sim_bridge.frames import wrap_pi
 from sim_bridge.lockstep import LockstepSim
 from sim_bridge.scenario import Scenario
 from sim_bridge.scenario_sim import ScenarioSim
+from sim_bridge.sensors import SensorProfile, sensor_profile
 from sim_bridge.world_channel import WorldPublisher
 from sim_bridge.world_channel import encode as encode_world
 
@@ -50,25 +52,31 @@ EVENT_GRACE_S = 0.5
 STATUSTEXT and the final telemetry reach the clients."""
 SCENARIO_TAG = "scenario: "
 """Prefix of the STATUSTEXT the bridge sends at t = 0 naming its scenario (read by replay)."""
+SENSORS_TAG = "sensors: "
+"""Prefix of the STATUSTEXT the bridge sends at t = 0 naming the sensor profile it was told
+to fly the learner on (``--sensors``; read by replay). Absent: the scenario's own."""
 
 
 # -- scenarios ----------------------------------------------------------------------------------
-def _hover(seed: int) -> LockstepSim:
-    """One F450 on its gear at the origin (sysid 1)."""
+def _hover(seed: int, sensors: SensorProfile | None = None) -> LockstepSim:
+    """One F450 on its gear at the origin (sysid 1), flying on ``sensors`` (default
+    ``ideal``: the truth)."""
     sim = LockstepSim(seed=seed)
-    sim.add_vehicle(AirframeConfig())
+    sim.add_vehicle(AirframeConfig(), sensors=sensors)
     return sim
 
 
-SCENARIOS: dict[str, Callable[[int], LockstepSim]] = {"hover": _hover}
+SCENARIOS: dict[str, Callable[[int, SensorProfile | None], LockstepSim]] = {"hover": _hover}
 """Scenarios the bridge can run; ``hover`` is always available."""
 
 
-def build_scenario(name: str, seed: int = 0) -> LockstepSim:
+def build_scenario(name: str, seed: int = 0,
+                   sensors: SensorProfile | None = None) -> LockstepSim:
     try:
-        return SCENARIOS[name](seed)
+        factory = SCENARIOS[name]
     except KeyError:
         raise ValueError(f"unknown scenario {name!r}; known: {', '.join(SCENARIOS)}") from None
+    return factory(seed, sensors)
 
 
 # -- the stepping code ----------------------------------------------------------------------------
@@ -181,6 +189,9 @@ class BridgeConfig:
     """World-channel frame rate in simulated time, Hz."""
     until_event: bool = False
     """Stop at the learner's first catch, collision or geofence violation (an episode)."""
+    sensors: str | None = None
+    """Sensor profile the learner flies on (``sim_bridge.sensors.PROFILES``: ideal, sih,
+    gps, rtk); None: the scenario's (``ideal`` for the built-in ``hover``)."""
 
 
 @dataclass
@@ -194,14 +205,22 @@ class Bridge:
     world: WorldPublisher | None = None
     outcome: dict[str, Any] | None = None
     """The learner's first event: kind, category, time, position (None while flying)."""
+    sensors: SensorProfile | None = None
+    """The profile the learner flies on (set by ``open``)."""
 
     def _build(self) -> tuple[LockstepSim, ScenarioSim | None]:
         cfg = self.config
+        override = None if cfg.sensors is None else sensor_profile(cfg.sensors)
         if cfg.scenario in SCENARIOS:
-            return build_scenario(cfg.scenario, cfg.seed), None
+            self.sensors = override or sensor_profile(None)
+            return build_scenario(cfg.scenario, cfg.seed, self.sensors), None
         if cfg.resolver is None:
             raise ValueError(f"unknown scenario {cfg.scenario!r}; known: {', '.join(SCENARIOS)}")
-        ss = ScenarioSim.for_episode(cfg.resolver(cfg.scenario), cfg.seed)
+        sc = cfg.resolver(cfg.scenario)
+        if override is not None:
+            sc = dataclasses.replace(sc, sensors=override)
+        self.sensors = sc.sensors
+        ss = ScenarioSim.for_episode(sc, cfg.seed)
         return ss.sim, ss
 
     def open(self) -> list[str]:
@@ -211,6 +230,8 @@ class Bridge:
             raise ValueError(f"--speed must be a positive number, got {cfg.speed}")
         for url in cfg.urls:
             UdpTransport(url)  # validate every URL before opening any socket
+        if cfg.sensors is not None:
+            sensor_profile(cfg.sensors)  # an unknown profile is an error before any socket
         if cfg.world_url is not None:
             self.world = WorldPublisher(cfg.world_url)
             if not cfg.world_hz > 0:
@@ -239,7 +260,9 @@ class Bridge:
                              f"MAVSDK 'udpin://0.0.0.0:{tr.port}', QGC/MAVProxy "
                              f"'udpin:0.0.0.0:{tr.port}'")
         ep.announce(f"{SCENARIO_TAG}{cfg.scenario}" + (
-            f" seed={cfg.seed}" if self.scenario_sim is not None else ""))
+            f" seed={cfg.seed}" if self.scenario_sim is not None or cfg.seed else ""))
+        if cfg.sensors is not None:
+            ep.announce(f"{SENSORS_TAG}{cfg.sensors}")
         if self.world is not None:
             if self.scenario_sim is None:
                 raise ValueError("the world channel needs a scenario with a world "
@@ -329,6 +352,7 @@ class Bridge:
         n, e, d = loop.sim.vehicles[0].airframe.read_position_velocity()[:3]
         return {
             "scenario": self.config.scenario,
+            "sensors": self.sensors.name if self.sensors is not None else None,
             "sim_time_s": loop.sim.time_s,
             "rejected_total": ep.rejected.total,
             "rejected": dict(ep.rejected.counts),
@@ -391,26 +415,33 @@ def replay(path: Path | str, scenario: str | None = None,
     recorded_pos: dict[int, list[tuple[float, float, float]]] = {}
     found_scenario = None
     found_seed: int | None = None
+    found_sensors: str | None = None
     for t_us, frame in records:
         msg = decoder.decode(bytearray(frame))
         if msg.get_srcSystem() == sysid and msg.get_srcComponent() == COMPID:
             mtype = msg.get_type()
             if mtype == "LOCAL_POSITION_NED":
                 recorded_pos.setdefault(msg.time_boot_ms, []).append((msg.x, msg.y, msg.z))
-            elif mtype == "STATUSTEXT" and found_scenario is None:
+            elif mtype == "STATUSTEXT":
                 tag = parse_scenario_tag(msg.text)
-                if tag is not None:
+                if tag is not None and found_scenario is None:
                     found_scenario, found_seed = tag
+                elif msg.text.startswith(SENSORS_TAG) and found_sensors is None:
+                    found_sensors = msg.text[len(SENSORS_TAG):]
         else:
             incoming.append((t_us - base_us, frame))
     name = scenario or found_scenario or "hover"
+    sensors = None if found_sensors is None else sensor_profile(found_sensors)
     if name in SCENARIOS:
-        sim = build_scenario(name)
+        sim = build_scenario(name, found_seed or 0, sensors)
         loop = SimLoop(sim)
     else:
         if resolver is None:
             raise ValueError(f"tlog scenario {name!r} is not built in; pass a resolver")
-        ss = ScenarioSim.for_episode(resolver(name), found_seed or 0)
+        sc = resolver(name)
+        if sensors is not None:
+            sc = dataclasses.replace(sc, sensors=sensors)
+        ss = ScenarioSim.for_episode(sc, found_seed or 0)
         sim = ss.sim
         loop = SimLoop(sim, stepper=ss)
     ep = loop.endpoint(sysid)
@@ -445,6 +476,7 @@ def replay(path: Path | str, scenario: str | None = None,
     return {
         "tlog": str(path),
         "scenario": name,
+        "sensors": found_sensors,
         "sysid": sysid,
         "records": len(records),
         "incoming_replayed": idx,
