@@ -407,7 +407,8 @@ def replay(path: Path | str, scenario: str | None = None,
     """Re-simulate a recorded session: feed its incoming frames at their recorded times.
 
     Returns the figures, including ``max_position_deviation_m`` between each recorded
-    LOCAL_POSITION_NED and the re-simulated position at the same time (float32, as sent).
+    LOCAL_POSITION_NED and the re-simulated one at the same time (float32, as sent: the
+    position the autopilot navigates on, the estimate when it flies on sensors).
     """
     records, decoder, base_us = open_tlog(path)
     sysid = _vehicle_sysid(decoder, records)
@@ -447,7 +448,7 @@ def replay(path: Path | str, scenario: str | None = None,
     ep = loop.endpoint(sysid)
     link = MemoryLink()
     ep.add_link(link.vehicle, "quiet")
-    airframe = sim.vehicles[[e.sysid for e in loop.endpoints].index(sysid)].airframe
+    nav = ep.state  # what LOCAL_POSITION_NED reports: the truth, or the estimate on sensors
     end_us = records[-1][0] - base_us
     idx = 0
     worst = 0.0
@@ -464,7 +465,7 @@ def replay(path: Path | str, scenario: str | None = None,
         client.inbox.clear()  # the replayed endpoint's answers are not needed
         rec = recorded_pos.get(int(round(now * 1e3)))
         if rec is not None:  # telemetry of this step is built from the state before it
-            n, e, d = airframe.read_position_velocity()[:3]
+            n, e, d = nav.read_position_velocity()[:3]
             pos = (float(f32(n)), float(f32(e)), float(f32(d)))
             for r in rec:
                 worst = max(worst, math.dist(pos, r))

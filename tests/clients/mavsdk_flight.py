@@ -31,58 +31,83 @@ def wait_for(what: str, cond: Any, timeout_s: float) -> None:
     raise TimeoutError(f"timed out waiting for {what}")
 
 
-def main(port: int) -> int:
-    out: dict[str, Any] = {"modes": []}
-    cfg = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
-    mav = Mavsdk(cfg)
-    mav.add_any_connection(f"udpin://127.0.0.1:{port}")
-    system = mav.first_autopilot(15.0)
-    if system is None:
-        raise TimeoutError("no autopilot discovered")
-    tel, act, off = Telemetry(system), Action(system), Offboard(system)
+class Flight:
+    """A MAVSDK session with the first autopilot heard on udp 127.0.0.1:PORT; ``out`` collects
+    what it saw (``modes``: each flight mode when it changed)."""
 
-    def mode() -> str:
-        name = tel.flight_mode().name
-        if not out["modes"] or out["modes"][-1] != name:
-            out["modes"].append(name)
+    def __init__(self, port: int) -> None:
+        self.out: dict[str, Any] = {"modes": []}
+        cfg = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
+        self.mav = Mavsdk(cfg)
+        self.mav.add_any_connection(f"udpin://127.0.0.1:{port}")
+        system = self.mav.first_autopilot(15.0)
+        if system is None:
+            raise TimeoutError("no autopilot discovered")
+        self.system = system
+        self.tel, self.act, self.off = Telemetry(system), Action(system), Offboard(system)
+
+    def mode(self) -> str:
+        name = str(self.tel.flight_mode().name)
+        modes = self.out["modes"]
+        if not modes or modes[-1] != name:
+            modes.append(name)
         return name
 
-    def alt() -> float:
-        return float(tel.position().relative_altitude_m)
+    def alt(self) -> float:
+        return float(self.tel.position().relative_altitude_m)
 
-    wait_for("global position and home", lambda: tel.health().is_global_position_ok
-             and tel.health().is_home_position_ok, 15.0)
-    mode()
-    act.set_takeoff_altitude(3.0)
-    out["takeoff_altitude_param_m"] = act.get_takeoff_altitude()
-    act.arm()
-    wait_for("armed", tel.armed, 5.0)
-    act.takeoff()
-    wait_for("takeoff to 3 m", lambda: mode() == "HOLD" and alt() > 2.5, 20.0)
-    out["alt_after_takeoff_m"] = alt()
-    off.set_velocity_body(VelocityBodyYawspeed(0.0, 0.0, 0.0, 0.0))
-    off.start()
-    wait_for("offboard", lambda: mode() == "OFFBOARD", 5.0)
-    p0 = tel.position_velocity_ned().position
-    off.set_velocity_body(VelocityBodyYawspeed(2.0, 0.0, 0.0, 20.0))
-    time.sleep(3.0)
-    out["yaw_after_body_deg"] = tel.attitude_euler().yaw_deg
-    off.set_velocity_ned(VelocityNedYaw(0.0, 2.0, 0.0, 90.0))
-    time.sleep(3.0)
-    pv = tel.position_velocity_ned()
-    out["velocity_ned_m_s"] = [pv.velocity.north_m_s, pv.velocity.east_m_s,
-                               pv.velocity.down_m_s]
-    out["moved_m"] = [pv.position.north_m - p0.north_m, pv.position.east_m - p0.east_m]
-    q = tel.attitude_quaternion()
-    out["quaternion_norm"] = (q.w * q.w + q.x * q.x + q.y * q.y + q.z * q.z) ** 0.5
-    out["yaw_after_ned_deg"] = tel.attitude_euler().yaw_deg
-    off.stop()
-    wait_for("hold after offboard stop", lambda: mode() == "HOLD", 5.0)
-    act.land()
-    wait_for("landed and disarmed", lambda: (mode(), not tel.armed())[1], 30.0)
-    out["in_air_at_end"] = tel.in_air()
-    out["ok"] = True
-    print(json.dumps(out), flush=True)
+    def wait_position_and_home(self, timeout_s: float = 15.0) -> None:
+        tel = self.tel
+        wait_for("global position and home", lambda: tel.health().is_global_position_ok
+                 and tel.health().is_home_position_ok, timeout_s)
+        self.mode()
+
+    def take_off(self, altitude_m: float = 3.0) -> None:
+        """Arm and take off to ``altitude_m``; returns in HOLD at that height."""
+        act, out = self.act, self.out
+        act.set_takeoff_altitude(altitude_m)
+        out["takeoff_altitude_param_m"] = act.get_takeoff_altitude()
+        act.arm()
+        wait_for("armed", self.tel.armed, 5.0)
+        act.takeoff()
+        wait_for(f"takeoff to {altitude_m:g} m",
+                 lambda: self.mode() == "HOLD" and self.alt() > altitude_m - 0.5, 20.0)
+        out["alt_after_takeoff_m"] = self.alt()
+
+    def fly_offboard(self) -> None:
+        """OFFBOARD: 3 s of set_velocity_body (2 m/s forward, 20 deg/s yaw), then 3 s of
+        set_velocity_ned (2 m/s east, yaw 90 deg); leaves that last setpoint streaming."""
+        tel, off, out = self.tel, self.off, self.out
+        off.set_velocity_body(VelocityBodyYawspeed(0.0, 0.0, 0.0, 0.0))
+        off.start()
+        wait_for("offboard", lambda: self.mode() == "OFFBOARD", 5.0)
+        p0 = tel.position_velocity_ned().position
+        off.set_velocity_body(VelocityBodyYawspeed(2.0, 0.0, 0.0, 20.0))
+        time.sleep(3.0)
+        out["yaw_after_body_deg"] = tel.attitude_euler().yaw_deg
+        off.set_velocity_ned(VelocityNedYaw(0.0, 2.0, 0.0, 90.0))
+        time.sleep(3.0)
+        pv = tel.position_velocity_ned()
+        out["velocity_ned_m_s"] = [pv.velocity.north_m_s, pv.velocity.east_m_s,
+                                   pv.velocity.down_m_s]
+        out["moved_m"] = [pv.position.north_m - p0.north_m, pv.position.east_m - p0.east_m]
+        q = tel.attitude_quaternion()
+        out["quaternion_norm"] = (q.w * q.w + q.x * q.x + q.y * q.y + q.z * q.z) ** 0.5
+        out["yaw_after_ned_deg"] = tel.attitude_euler().yaw_deg
+
+
+def main(port: int) -> int:
+    f = Flight(port)
+    f.wait_position_and_home()
+    f.take_off(3.0)
+    f.fly_offboard()
+    f.off.stop()
+    wait_for("hold after offboard stop", lambda: f.mode() == "HOLD", 5.0)
+    f.act.land()
+    wait_for("landed and disarmed", lambda: (f.mode(), not f.tel.armed())[1], 30.0)
+    f.out["in_air_at_end"] = f.tel.in_air()
+    f.out["ok"] = True
+    print(json.dumps(f.out), flush=True)
     return 0
 
 
