@@ -25,7 +25,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from sim_bridge.bridge import replay
 from sim_bridge.frames import GeoOrigin
 from tests.data.record_fixtures import bad_frames
-from tests.mavlink_helpers import ARM
+from tests.mavlink_helpers import ARM, read_tlog
 
 ROOT = Path(__file__).resolve().parent.parent
 BIN = Path(sys.executable).parent
@@ -130,6 +130,81 @@ def test_mavsdk_arms_takes_off_flies_offboard_and_lands(tmp_path: Path) -> None:
     # The tlog was closed on SIGINT and replays exactly.
     out = replay(tlog)
     assert out["position_samples_compared"] > 10
+    assert out["max_position_deviation_m"] == 0.0
+
+
+AUTO_LAND = 100925440
+"""HEARTBEAT custom_mode of AUTO.LAND (main 4, sub 6)."""
+EKF2_NOAID_TOUT_S = 5.0
+"""The parameter's default (5,000,000 us): how long the estimate outlives its last GPS."""
+
+
+def test_mavsdk_on_gps_sensors_injects_gps_failure_and_lands(tmp_path: Path) -> None:
+    """The MAVSDK client on ``--sensors gps``: a converged estimate, GPS info, a draining
+    battery, SYS_FAILURE_EN set by the Param plugin, and the GPS-off failover to AUTO.LAND
+    after EKF2_NOAID_TOUT, landing and disarming."""
+    port = free_udp_port()
+    tlog = tmp_path / "gps.tlog"
+    with bridge(["--mavlink", f"udpout:127.0.0.1:{port}", "--speed", "2", "--sensors", "gps",
+                 "--tlog", str(tlog)], tmp_path) as b:
+        assert any("sensors gps" in line for line in b.banner), b.banner
+        seen = run_client("mavsdk_gps_failure.py", str(port))
+        summary = b.stop()
+    assert seen["ok"], seen
+    assert summary["sensors"] == "gps"
+    # GPS before the fault: a 3D fix with satellites, the accuracy the profile reports.
+    for key in ("gps_before", "gps_in_flight"):
+        assert seen[key]["fix_type"] == "FIX_3D" and seen[key]["satellites"] > 0, seen[key]
+        assert 0.0 < seen[key]["h_acc_m"] < 5.0
+    # Offboard velocity on the estimate: looser than on truth.
+    assert seen["modes"][-4:] == ["TAKEOFF", "HOLD", "OFFBOARD", "LAND"], seen["modes"]
+    assert seen["alt_after_takeoff_m"] > 2.5
+    vn, ve, vd = seen["velocity_ned_m_s"]
+    assert abs(ve - 2.0) < 0.5 and abs(vn) < 0.5 and abs(vd) < 0.5
+    assert abs(seen["yaw_after_ned_deg"] - 90.0) < 10.0
+    assert seen["moved_m"][1] > 4.0
+    # Refused while SYS_FAILURE_EN is 0: by MAVSDK itself (it read the parameter: DISABLED)
+    # or, when its read did not answer in time, by the vehicle (DENIED); a plugin with a
+    # stale "enabled" sends the command and gets the vehicle's DENIED.
+    assert seen["sys_failure_en_before"] == 0 and seen["sys_failure_en_after"] == 1
+    assert seen["inject_before_enable"] in ("DISABLED", "DENIED")
+    assert seen["inject_gps_ok_enabled"] == "SUCCESS"
+    assert seen["inject_with_param_back_at_0"] == "DENIED"
+    assert seen["inject_after_enable"] == "SUCCESS"
+    # The reaction, seen by MAVSDK: health's global position at once, LAND, landed, disarmed.
+    assert seen["wall_global_position_not_ok_s"] < seen["wall_land_s"]
+    assert seen["gps_after_failure"]["fix_type"] in ("NO_GPS", "NO_FIX")
+    assert seen["in_air_at_end"] is False and seen["armed_at_end"] is False
+    assert seen["landed_state_at_end"] == "ON_GROUND"
+    assert "Failsafe: position estimate lost, descending" in seen["status_texts"]
+    assert summary["mode"] == "LAND" and summary["armed"] is False
+    # The battery drained while flying (BATTERY_STATUS through MAVSDK).
+    start, mid, end = (seen[k] for k in ("battery_start", "battery_in_flight", "battery_end"))
+    assert end["remaining_percent"] < start["remaining_percent"]
+    assert mid["voltage_v"] < start["voltage_v"] and mid["current_a"] > 5.0
+    # In simulated time (the tlog): the 420 ACKs, then LAND EKF2_NOAID_TOUT after the
+    # accepted GPS-off (plus up to the next GPS sample and a commander tick), no crash.
+    log = read_tlog(tlog)
+    acks = [(m._timestamp, m.result) for m in log["COMMAND_ACK"]
+            if m.command == mavlink.MAV_CMD_INJECT_FAILURE]
+    assert [r for _, r in acks] == [mavlink.MAV_RESULT_ACCEPTED if ok else
+                                    mavlink.MAV_RESULT_DENIED for ok in
+                                    ([False] if seen["inject_before_enable"] == "DENIED"
+                                     else []) + [True, False, True]]
+    t_fail = acks[-1][0]
+    t_land = min(m._timestamp for m in log["HEARTBEAT"]
+                 if m.custom_mode == AUTO_LAND and m._timestamp > t_fail)
+    assert EKF2_NOAID_TOUT_S - 0.3 < t_land - t_fail < EKF2_NOAID_TOUT_S + 1.0, t_land - t_fail
+    gps_bad = min(m._timestamp for m in log["SYS_STATUS"] if m._timestamp > t_fail and not
+                  m.onboard_control_sensors_health & mavlink.MAV_SYS_STATUS_SENSOR_GPS)
+    assert gps_bad - t_fail < 1.5
+    texts = [m.text for m in log["STATUSTEXT"]]
+    assert not any(t.startswith("Crash detected") for t in texts)
+    assert texts.index("Landing detected") < texts.index(
+        "Disarmed by auto-disarm after landing")
+    # The session replays exactly, on the same profile (the bridge's "sensors: gps" tag).
+    out = replay(tlog)
+    assert out["sensors"] == "gps" and out["position_samples_compared"] > 10
     assert out["max_position_deviation_m"] == 0.0
 
 
