@@ -101,10 +101,31 @@ def test_bridge_banner_and_bad_arguments(tmp_path: Path) -> None:
     assert json.loads(out.strip().splitlines()[-1])["sim_time_s"] == pytest.approx(4.0)
     assert 0.95 < wall < 2.0, wall
     for bad in (["--mavlink", "tcp:1.2.3.4:5"], ["--signing-key", "abc"],
-                ["--scenario", "nope"]):
+                ["--scenario", "nope"], ["--sensors", "nope"]):
         done = subprocess.run([str(BIN / "counterdrone"), "bridge", *bad], cwd=tmp_path,
                               capture_output=True, text=True, timeout=30)
         assert done.returncode == 2, (bad, done.stdout, done.stderr)
+    assert "unknown profile 'nope'" in done.stderr, done.stderr
+
+
+@pytest.mark.parametrize(("scenario", "sensors", "expected"), [
+    ("hover", None, "ideal"), ("hover", "rtk", "rtk"),
+    ("open-sky-30m", None, "ideal"), ("open-sky-30m", "gps", "gps")])
+def test_bridge_sensors_option_sets_the_learners_profile(
+        scenario: str, sensors: str | None, expected: str) -> None:
+    from scenarios.presets import resolve
+    from sim_bridge.bridge import Bridge, BridgeConfig
+
+    b = Bridge(BridgeConfig(scenario=scenario, sensors=sensors, resolver=resolve,
+                            urls=(f"udpin:127.0.0.1:{free_udp_port()}",)))
+    try:
+        b.open()
+        assert b.loop is not None
+        suite = b.loop.sim.vehicles[0].autopilot.sensors
+        assert b.summary()["sensors"] == expected
+        assert (suite is None) if expected == "ideal" else suite.profile.name == expected
+    finally:
+        b.close()
 
 
 def test_mavsdk_arms_takes_off_flies_offboard_and_lands(tmp_path: Path) -> None:
