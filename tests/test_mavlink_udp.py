@@ -203,8 +203,9 @@ def test_mavsdk_on_gps_sensors_injects_gps_failure_and_lands(tmp_path: Path) -> 
     start, mid, end = (seen[k] for k in ("battery_start", "battery_in_flight", "battery_end"))
     assert end["remaining_percent"] < start["remaining_percent"]
     assert mid["voltage_v"] < start["voltage_v"] and mid["current_a"] > 5.0
-    # In simulated time (the tlog): the 420 ACKs, then LAND EKF2_NOAID_TOUT after the
-    # accepted GPS-off (plus up to the next GPS sample and a commander tick), no crash.
+    # In simulated time (the tlog): the 420 ACKs; the failsafe EKF2_NOAID_TOUT after the last
+    # GPS sample fused (at most one 5 Hz GPS period before the accepted GPS-off), announced
+    # at once and shown by the next 1 Hz HEARTBEAT as AUTO.LAND; landed, disarmed, no crash.
     log = read_tlog(tlog)
     acks = [(m._timestamp, m.result) for m in log["COMMAND_ACK"]
             if m.command == mavlink.MAV_CMD_INJECT_FAILURE]
@@ -213,9 +214,13 @@ def test_mavsdk_on_gps_sensors_injects_gps_failure_and_lands(tmp_path: Path) -> 
                                     ([False] if seen["inject_before_enable"] == "DENIED"
                                      else []) + [True, False, True]]
     t_fail = acks[-1][0]
+    t_text = min(m._timestamp for m in log["STATUSTEXT"]
+                 if m.text == "Failsafe: position estimate lost, descending")
+    assert EKF2_NOAID_TOUT_S - 0.25 < t_text - t_fail <= EKF2_NOAID_TOUT_S + 0.05, \
+        t_text - t_fail
     t_land = min(m._timestamp for m in log["HEARTBEAT"]
                  if m.custom_mode == AUTO_LAND and m._timestamp > t_fail)
-    assert EKF2_NOAID_TOUT_S - 0.3 < t_land - t_fail < EKF2_NOAID_TOUT_S + 1.0, t_land - t_fail
+    assert 0.0 <= t_land - t_text <= 1.0 + 1e-6, t_land - t_text
     gps_bad = min(m._timestamp for m in log["SYS_STATUS"] if m._timestamp > t_fail and not
                   m.onboard_control_sensors_health & mavlink.MAV_SYS_STATUS_SENSOR_GPS)
     assert gps_bad - t_fail < 1.5
