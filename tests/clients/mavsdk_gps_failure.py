@@ -17,6 +17,7 @@ its last line (with ``error`` on a failure); exits non-zero at the first failure
 from __future__ import annotations
 
 import json
+import math
 import sys
 import time
 from typing import Any
@@ -26,10 +27,15 @@ from mavsdk.plugins.param import Param
 from mavsdk_flight import Flight, wait_for
 
 
-def battery(f: Flight) -> dict[str, float]:
+def finite(x: float) -> float | None:
+    """``x``, or None where MAVSDK reports NaN (not known yet): the output stays JSON."""
+    return float(x) if math.isfinite(x) else None
+
+
+def battery(f: Flight) -> dict[str, float | None]:
     b = f.tel.battery()
-    return {"remaining_percent": float(b.remaining_percent), "voltage_v": float(b.voltage_v),
-            "current_a": float(b.current_battery_a)}
+    return {"remaining_percent": finite(b.remaining_percent), "voltage_v": finite(b.voltage_v),
+            "current_a": finite(b.current_battery_a)}
 
 
 def gps(f: Flight) -> dict[str, Any]:
@@ -100,7 +106,7 @@ def main(port: int, out: dict[str, Any]) -> int:
     out["battery_end"] = battery(f)
     out["status_texts"] = texts[-20:]
     out["ok"] = True
-    print(json.dumps(out), flush=True)
+    print(json.dumps(out, allow_nan=False), flush=True)
     return 0
 
 
