@@ -114,6 +114,8 @@ GPS_HDOP_X100 = 80
 """GPS_RAW_INT eph/epv carry HDOP/VDOP x 100 (PX4 does); the accuracy in metres goes in
 h_acc/v_acc (mm). Satellite geometry of a clear sky: HDOP 0.8, VDOP 1.2."""
 GPS_VDOP_X100 = 120
+NO_ACCURACY = 0xFFFFFFFF
+"""GPS_RAW_INT h_acc / v_acc / vel_acc without a fix (mm): no accuracy to claim."""
 GPS_LOST_S = 1.0
 """GPS_RAW_INT reports no fix when the receiver sent nothing for this long, s."""
 STANDARD_PRESSURE_HPA = 1013.25
@@ -1016,6 +1018,7 @@ class Endpoint:
         """The receiver's latest fix (its own error, delay and accuracy), not the estimate;
         on truth, the true position with a 1 cm accuracy."""
         sensors = self.autopilot.sensors
+        hdop, vdop = GPS_HDOP_X100, GPS_VDOP_X100
         if sensors is None:
             n, e, d, vn, ve, vd = self.truth.read_position_velocity()
             fix, h_acc, v_acc, vel_acc, sats = GPS_FIX_TYPE, 10, 10, 10, GPS_SATELLITES
@@ -1023,20 +1026,24 @@ class Endpoint:
             g = sensors.last_gps
             if g is None:
                 return codec.gps_raw_int_encode(_us(now), mavlink.GPS_FIX_TYPE_NO_FIX, 0, 0, 0,
-                                                65535, 65535, 65535, 65535, 0)
+                                                65535, 65535, 65535, 65535, 0, 0, NO_ACCURACY,
+                                                NO_ACCURACY, NO_ACCURACY)
             n, e, d, vn, ve, vd = g
             prof = sensors.profile
             fresh = now - sensors.gps_time_s - sensors.gps_delay_s <= GPS_LOST_S
             fix = GPS_FIX_TYPE if fresh else mavlink.GPS_FIX_TYPE_NO_FIX
-            h_acc = int(round(prof.gps_eph_m * 1000.0))
-            v_acc = int(round(prof.gps_epv_m * 1000.0))
-            vel_acc = max(10, int(round(prof.gps_vel_noise_h_m_s * 1000.0)))
+            h_acc = int(round(prof.gps_eph_m * 1000.0)) if fresh else NO_ACCURACY
+            v_acc = int(round(prof.gps_epv_m * 1000.0)) if fresh else NO_ACCURACY
+            vel_acc = (max(10, int(round(prof.gps_vel_noise_h_m_s * 1000.0))) if fresh
+                       else NO_ACCURACY)
             sats = prof.gps_satellites if fresh else 0
+            if not fresh:
+                hdop = vdop = 65535
         lat, lon, alt = self._geo(n, e, d)
         vel = min(int(round(math.hypot(vn, ve) * 100.0)), 65534)
         cog = int(round(math.degrees(math.atan2(ve, vn)) * 100.0)) % 36000 if vel > 10 else 65535
-        return codec.gps_raw_int_encode(_us(now), fix, lat, lon, alt, GPS_HDOP_X100,
-                                        GPS_VDOP_X100, vel, cog, sats, 0, h_acc, v_acc, vel_acc)
+        return codec.gps_raw_int_encode(_us(now), fix, lat, lon, alt, hdop, vdop, vel, cog, sats,
+                                        0, h_acc, v_acc, vel_acc)
 
     def _estimator_status(self, codec: Any, now: float) -> Any:
         ekf = self.autopilot.estimator

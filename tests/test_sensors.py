@@ -207,7 +207,8 @@ def test_gps_off_in_offboard_fails_over_to_a_descent_and_lands() -> None:
     assert rig.cmd.nav_state is NavState.AUTO_LAND and rig.cmd.failsafe == "position estimate lost"
     assert "Failsafe: position estimate lost, descending" in texts(msgs)
     gps = of_type(msgs, "GPS_RAW_INT")[-1]
-    assert gps.fix_type == mavlink.GPS_FIX_TYPE_NO_FIX
+    assert gps.fix_type == mavlink.GPS_FIX_TYPE_NO_FIX and gps.satellites_visible == 0
+    assert gps.h_acc == gps.v_acc == 0xFFFFFFFF and gps.eph == 65535  # no accuracy claimed
     for _ in range(40):
         rig.run(1.0)
         if not rig.cmd.armed:
