@@ -50,6 +50,7 @@ PARTS = {
     "reward": ("rewards.py",),
     "traffic_and_events": ("traffic.py", "events.py", "world.py"),
     "detector": ("detection/", "torch"),
+    "sensors_estimator": ("sensors.py", "estimator.py", "filterpy", "battery.py"),
 }
 
 
