@@ -352,10 +352,12 @@ class Autopilot:
         and airframe's tick state handed over; False: its ticks run in Python."""
         af = self._fast_io
         cmd = self.commander
-        if (af is None or self.estimator is not None or self._fixed_esc is not None
+        if (af is None or self._fixed_esc is not None
                 or cmd.nav_state is not NavState.OFFBOARD or not cmd.armed or cmd.landed
                 or cmd.crashed is not None or af.crashed is not None):
             return False  # (fixed ESC: off or idle since the last tick, till the next)
+        if self.estimator is not None and not self._nav_begin():
+            return False
         sp = cmd._offboard_sp
         if sp is None:
             return False
@@ -383,6 +385,8 @@ class Autopilot:
          n, e, d, vn, ve, vd, roll, pitch, yaw) = c.fast_state()
         if not ticks:
             return 0
+        if self.estimator is not None:
+            self._nav_end(now)
         cmd = self.commander
         af = self._fast_io
         cmd._yaw_sp = yaw_sp
@@ -397,6 +401,31 @@ class Autopilot:
         self.q_sp = (q0, q1, q2, q3)
         self._fixed_esc = None
         return int(ticks)
+
+    def _nav_begin(self) -> bool:
+        """Hand a vehicle on sensors to the compiled tick (``Nav`` in inner_loop.c): its
+        sensors and the estimator's prediction run there on the ticks without a GPS sample
+        or a fusion; False where it cannot (a sensor fault, the estimator not started)."""
+        s, ekf, c = self.sensors, self.estimator, self._c
+        assert ekf is not None and c is not None
+        if not ekf.initialised or not s.compiled_ok:
+            return False
+        s.compiled_noise()
+        sstate, shist = s.compiled_state()
+        estate, ehist = ekf.compiled_state()
+        c.nav_begin(s.compiled_consts() + ekf.compiled_consts(), sstate + estate, shist, ehist,
+                    s._noise_arr)
+        return True
+
+    def _nav_end(self, now: float) -> None:
+        """Take back the sensors' and the estimator's state after compiled ticks."""
+        s, ekf, c = self.sensors, self.estimator, self._c
+        assert ekf is not None and c is not None
+        state, shist, ehist = c.nav_state()
+        mag_before = s.samples["mag"]
+        s.load_compiled(state[:24], shist)
+        ekf.load_compiled(state[24:], ehist, now,
+                          s.last_mag_gauss if s.samples["mag"] != mag_before else None)
 
     def _fast_tick(self, now: float) -> bool:
         """This tick compiled; False where it is left to Python."""

@@ -356,6 +356,41 @@ class NavigationEstimator:
         py[2] = p11 - k1 * p01
         st.mag_fused += 1
 
+    # -- the compiled tick (autopilot_emulator/inner_loop.c, Nav) -----------------------------
+    def compiled_consts(self) -> tuple[float, ...]:
+        return (self._q_yaw, self._q_gyro_bias, self._g_dt, self._noaid_s, TWO_PI,
+                float(self._fuse_every), float(self._history.maxlen or 1))
+
+    def compiled_state(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
+        """(state, flat history) for the compiled tick; layout in inner_loop.c."""
+        st = self.status
+        state = (*self.pos, *self.vel, *self.acc_bias, self.yaw, self.gyro_bias_z, *self._pyaw,
+                 self._baro_sum, float(self._baro_n), float(self._ticks),
+                 float(self._since_fusion), st.last_gps_fusion_s, st.last_height_fusion_s)
+        return state, tuple(x for row in self._history for x in row)
+
+    def load_compiled(self, v: tuple[float, ...], hist: tuple[float, ...], now: float,
+                      mag: tuple[float, float, float] | None) -> None:
+        """Take back the state after compiled ticks up to ``now`` (``compiled_state``'s
+        layout; ``mag``: the last tick's magnetometer sample, waiting for the fusion)."""
+        self.pos = [v[0], v[1], v[2]]
+        self.vel = [v[3], v[4], v[5]]
+        self.acc_bias = [v[6], v[7], v[8]]
+        self.yaw = v[9]
+        self.gyro_bias_z = v[10]
+        self._pyaw = [v[11], v[12], v[13]]
+        self._baro_sum = v[14]
+        self._baro_n = int(v[15])
+        self._ticks = int(v[16])
+        self._since_fusion = int(v[17])
+        if mag is not None:
+            self._mag = mag
+        self._history.clear()
+        self._history.extend(hist[i:i + 6] for i in range(0, len(hist), 6))  # type: ignore[misc]
+        st = self.status
+        st.horizontal_valid = now - st.last_gps_fusion_s <= self._noaid_s
+        st.vertical_valid = now - st.last_height_fusion_s <= self._noaid_s
+
     # -- what the autopilot reads -------------------------------------------------------------
     def position_velocity(self) -> tuple[float, float, float, float, float, float]:
         p, v = self.pos, self.vel

@@ -34,6 +34,7 @@
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
 #include <math.h>
+#include <string.h>
 
 typedef struct {
     /* Gains, set from the parameters (configure). */
@@ -483,6 +484,155 @@ typedef struct {
     double bat_limit; /* charge counter value from which the tick is left to Python */
 } Offboard;
 
+
+/* A vehicle on sensors (sim_bridge.sensors.SensorSuite and the prediction half of
+ * autopilot_emulator.estimator.NavigationEstimator.step, written out in the same order):
+ * the compiled tick samples the sensors and integrates the nominal state on the ticks with no
+ * GPS sample and no fusion due; every other tick is left to Python. */
+#define NAV_MAXH 64
+#define NAV_NOISE 20
+#define NAV_CONSTS 32
+#define NAV_STATE 44
+typedef struct {
+    /* SensorSuite constants */
+    double tick_s, acc_sig, gyr_sig, ab[3], gb[3], a_gps, q_gps, a_baro, q_baro;
+    double wh, wv, bw, bn, mn, field[3];
+    long baro_div, mag_div, gps_div;
+    int th_max;
+    /* NavigationEstimator constants */
+    double q_yaw, q_gb, g_dt, noaid, two_pi;
+    long fuse_every;
+    int eh_max;
+    /* SensorSuite state */
+    long sticks;
+    int has_prev;
+    double prev[3], ge[3], be;
+    double th[NAV_MAXH][6];
+    int th_n;
+    Py_ssize_t nk;
+    double dvb[3], gyr[3];
+    int baro_now, mag_now;
+    double baro_alt, mag[3];
+    long n_baro, n_mag;
+    /* NavigationEstimator state */
+    double pos[3], vel[3], bias[3], yaw, gbz, py[3];
+    double eh[NAV_MAXH][6];
+    int eh_n;
+    double baro_sum;
+    long baro_n;
+    long eticks, since;
+    double last_gps_f, last_hgt_f;
+    double yaw_err; /* estimated minus true heading of the last tick */
+} Nav;
+
+static void nav_push(double (*rows)[6], int *n, int max, const double *row) {
+    if (*n == max) {
+        memmove(rows[0], rows[1], sizeof(double) * 6 * (size_t)(max - 1));
+        *n = max - 1;
+    }
+    memcpy(rows[*n], row, sizeof(double) * 6);
+    *n += 1;
+}
+
+/* One tick of SensorSuite.sample and NavigationEstimator.step into nv (a copy): 0 where the
+ * tick is left to Python (a GPS sample, a fusion due, the noise block used up, an estimate
+ * about to lose its validity). */
+static int nav_tick(Nav *nv, const double *noise, Py_ssize_t noise_len, double now,
+                    const double *tpos, const double *tvel, double roll, double pitch,
+                    double yaw_t, double p, double q, double r) {
+    if (nv->sticks % nv->gps_div == 0) return 0;
+    if (nv->since + 1 >= nv->fuse_every) return 0;
+    if (nv->nk + NAV_NOISE > noise_len) return 0;
+    if (!(now - nv->last_gps_f <= nv->noaid) || !(now - nv->last_hgt_f <= nv->noaid)) return 0;
+    const double *w = noise + nv->nk;
+    nv->nk += NAV_NOISE;
+    long tick = nv->sticks;
+    nv->sticks = tick + 1;
+    double dt = nv->tick_s;
+    double cr = cos(roll), sr = sin(roll), cp = cos(pitch), sp = sin(pitch);
+    double cy = cos(yaw_t), sy = sin(yaw_t);
+    double r00 = cp * cy, r01 = sr * sp * cy - cr * sy, r02 = cr * sp * cy + sr * sy;
+    double r10 = cp * sy, r11 = sr * sp * sy + cr * cy, r12 = cr * sp * sy - sr * cy;
+    double r20 = -sp, r21 = sr * cp, r22 = cr * cp;
+    double fn, fe, fd;
+    if (!nv->has_prev) {
+        fn = 0.0;
+        fe = 0.0;
+        fd = -9.80665 * dt;
+    } else {
+        fn = tvel[0] - nv->prev[0];
+        fe = tvel[1] - nv->prev[1];
+        fd = tvel[2] - nv->prev[2] - 9.80665 * dt;
+    }
+    nv->has_prev = 1;
+    for (int i = 0; i < 3; i++) nv->prev[i] = tvel[i];
+    double sa = nv->acc_sig * dt;
+    nv->dvb[0] = r00 * fn + r10 * fe + r20 * fd + nv->ab[0] * dt + sa * w[0];
+    nv->dvb[1] = r01 * fn + r11 * fe + r21 * fd + nv->ab[1] * dt + sa * w[1];
+    nv->dvb[2] = r02 * fn + r12 * fe + r22 * fd + nv->ab[2] * dt + sa * w[2];
+    double sg = nv->gyr_sig;
+    nv->gyr[0] = p + nv->gb[0] + sg * w[3];
+    nv->gyr[1] = q + nv->gb[1] + sg * w[4];
+    nv->gyr[2] = r + nv->gb[2] + sg * w[5];
+    nv->ge[0] = nv->a_gps * nv->ge[0] + nv->q_gps * nv->wh * w[12];
+    nv->ge[1] = nv->a_gps * nv->ge[1] + nv->q_gps * nv->wh * w[13];
+    nv->ge[2] = nv->a_gps * nv->ge[2] + nv->q_gps * nv->wv * w[14];
+    nv->be = nv->a_baro * nv->be + nv->q_baro * nv->bw * w[15];
+    double row[6] = {tpos[0], tpos[1], tpos[2], tvel[0], tvel[1], tvel[2]};
+    nav_push(nv->th, &nv->th_n, nv->th_max, row);
+    nv->baro_now = tick % nv->baro_div == 0;
+    if (nv->baro_now) {
+        nv->baro_alt = -tpos[2] + nv->be + nv->bn * w[16];
+        nv->n_baro += 1;
+    }
+    nv->mag_now = tick % nv->mag_div == 0;
+    if (nv->mag_now) {
+        double bn = nv->field[0], be = nv->field[1], bd = nv->field[2], sm = nv->mn;
+        nv->mag[0] = r00 * bn + r10 * be + r20 * bd + sm * w[17];
+        nv->mag[1] = r01 * bn + r11 * be + r21 * bd + sm * w[18];
+        nv->mag[2] = r02 * bn + r12 * be + r22 * bd + sm * w[19];
+        nv->n_mag += 1;
+    }
+    /* NavigationEstimator.step, no GPS this tick. */
+    double yaw = nv->yaw + (nv->gyr[1] * sr + (nv->gyr[2] - nv->gbz) * cr) / cp * dt;
+    if (yaw > M_PI)
+        yaw -= nv->two_pi;
+    else if (yaw < -M_PI)
+        yaw += nv->two_pi;
+    nv->yaw = yaw;
+    double p01 = nv->py[1], p11 = nv->py[2];
+    nv->py[0] += -2.0 * dt * p01 + dt * dt * p11 + nv->q_yaw;
+    nv->py[1] = p01 - dt * p11;
+    nv->py[2] = p11 + nv->q_gb;
+    cy = cos(yaw);
+    sy = sin(yaw);
+    double dx = nv->dvb[0], dy = nv->dvb[1], dz = nv->dvb[2];
+    dx -= nv->bias[0] * dt;
+    dy -= nv->bias[1] * dt;
+    dz -= nv->bias[2] * dt;
+    double spcy = sp * cy, spsy = sp * sy;
+    double dvn = cp * cy * dx + (sr * spcy - cr * sy) * dy + (cr * spcy + sr * sy) * dz;
+    double dve = cp * sy * dx + (sr * spsy + cr * cy) * dy + (cr * spsy - sr * cy) * dz;
+    double dvd = -sp * dx + sr * cp * dy + cr * cp * dz + nv->g_dt;
+    double half_dt = 0.5 * dt;
+    double *ps = nv->pos, *vs = nv->vel;
+    double p0 = ps[0] + (vs[0] + vs[0] + dvn) * half_dt;
+    double p1 = ps[1] + (vs[1] + vs[1] + dve) * half_dt;
+    double p2 = ps[2] + (vs[2] + vs[2] + dvd) * half_dt;
+    double v0 = vs[0] + dvn, v1 = vs[1] + dve, v2 = vs[2] + dvd;
+    ps[0] = p0; ps[1] = p1; ps[2] = p2;
+    vs[0] = v0; vs[1] = v1; vs[2] = v2;
+    double erow[6] = {p0, p1, p2, v0, v1, v2};
+    nav_push(nv->eh, &nv->eh_n, nv->eh_max, erow);
+    if (nv->baro_now) {
+        nv->baro_sum += nv->baro_alt;
+        nv->baro_n += 1;
+    }
+    nv->eticks += 1;
+    nv->since += 1;
+    return 1;
+}
+
 typedef struct {
     PyObject_HEAD
     InnerLoop s;
@@ -502,16 +652,32 @@ typedef struct {
     PyObject *get[N_GET];
     PyObject *set[N_SET];
     PyObject *run;
+    /* A vehicle on sensors (nav_begin): its sensors and estimator, and their noise block. */
+    int nav_on;
+    Nav nav;
+    PyObject *nav_noise_obj;
+    Py_buffer nav_noise;
+    int nav_has_noise;
 } LoopObject;
 
 static int loop_traverse(LoopObject *self, visitproc visit, void *arg) {
+    Py_VISIT(self->nav_noise_obj);
     for (int i = 0; i < N_GET; i++) Py_VISIT(self->get[i]);
     for (int i = 0; i < N_SET; i++) Py_VISIT(self->set[i]);
     Py_VISIT(self->run);
     return 0;
 }
 
+static void nav_release(LoopObject *self) {
+    if (self->nav_has_noise) {
+        PyBuffer_Release(&self->nav_noise);
+        self->nav_has_noise = 0;
+    }
+    Py_CLEAR(self->nav_noise_obj);
+}
+
 static int loop_clear(LoopObject *self) {
+    nav_release(self);
     for (int i = 0; i < N_GET; i++) Py_CLEAR(self->get[i]);
     for (int i = 0; i < N_SET; i++) Py_CLEAR(self->set[i]);
     Py_CLEAR(self->run);
@@ -742,6 +908,7 @@ typedef struct {
     double pos[3], vel[3], ps[3], vs[3], as[3];
     double yaw_sp, yawspeed, ysp, new_air_speed, phi, theta, yaw;
     int on_ground;
+    Nav nav; /* a vehicle on sensors: its sensors and estimator after this tick */
 } Prepared;
 
 /* The airframe's health check, the estimate and Commander.update's OFFBOARD path, from the
@@ -775,6 +942,23 @@ static int fast_prepare(LoopObject *self, double now, Prepared *pre) {
     vel[1] = fve * o->ft_to_m;
     vel[2] = fvd * o->ft_to_m;
     double yaw = wrap_pi(psi);
+    if (self->nav_on) {
+        /* Autopilot._outer on sensors: sample, integrate, fly on the estimate. */
+        Nav *nv = &pre->nav;
+        memcpy(nv, &self->nav, sizeof(Nav));
+        double tpos[3] = {pos[0], pos[1], pos[2]}, tvel[3] = {vel[0], vel[1], vel[2]};
+        if (!nav_tick(nv, (const double *)self->nav_noise.buf,
+                      self->nav_noise.len / (Py_ssize_t)sizeof(double), now, tpos, tvel, phi,
+                      theta, yaw, p, q, r))
+            return 0;
+        for (int i = 0; i < 3; i++) {
+            pos[i] = nv->pos[i];
+            vel[i] = nv->vel[i];
+        }
+        double true_yaw = yaw;
+        yaw = nv->yaw;
+        nv->yaw_err = wrap_pi(yaw - true_yaw);
+    }
     pre->phi = phi;
     pre->theta = theta;
     pre->yaw = yaw;
@@ -841,6 +1025,20 @@ static void fast_commit(LoopObject *self, const Prepared *pre, double now) {
     il->thrust = thrust_to_attitude(c->thr_sp, pre->ysp, il->q_sp);
     il->yawspeed = pre->yawspeed;
     il->landed = 0;
+    if (self->nav_on) {
+        memcpy(&self->nav, &pre->nav, sizeof(Nav));
+        double e = pre->nav.yaw_err;
+        if (e != 0.0) { /* autopilot._turn_yaw(q_sp, -yaw_err): frames.quat_mul(a, q) */
+            double h = 0.5 * -e;
+            double aw = cos(h), ax = 0.0, ay = 0.0, az = sin(h);
+            double *b = il->q_sp;
+            double bw = b[0], bx = b[1], by = b[2], bz = b[3];
+            b[0] = aw * bw - ax * bx - ay * by - az * bz;
+            b[1] = aw * bx + ax * bw + ay * bz - az * by;
+            b[2] = aw * by - ax * bz + ay * bw + az * bx;
+            b[3] = aw * bz + ax * by - ay * bx + az * bw;
+        }
+    }
     o->yaw_sp = pre->yaw_sp;
     o->yawspeed = pre->yawspeed;
     o->was_on_ground = pre->on_ground;
@@ -905,6 +1103,161 @@ static PyObject *loop_offboard_tick(LoopObject *self, PyObject *const *args, Py_
     if (!ok) Py_RETURN_FALSE;
     fast_commit(self, &pre, now);
     Py_RETURN_TRUE;
+}
+
+
+static PyObject *dtuple(const double *v, int n);
+
+static int seq_doubles(PyObject *seq, Py_ssize_t n, double *out, const char *what) {
+    if (!PyTuple_Check(seq) || PyTuple_GET_SIZE(seq) != n) {
+        PyErr_Format(PyExc_TypeError, "%s takes a tuple of %zd floats", what, n);
+        return -1;
+    }
+    for (Py_ssize_t i = 0; i < n; i++) {
+        out[i] = PyFloat_AsDouble(PyTuple_GET_ITEM(seq, i));
+        if (out[i] == -1.0 && PyErr_Occurred()) return -1;
+    }
+    return 0;
+}
+
+static int rows_in(PyObject *seq, double (*rows)[6], int *n, int max, const char *what) {
+    if (!PyTuple_Check(seq) || PyTuple_GET_SIZE(seq) % 6 != 0 ||
+        PyTuple_GET_SIZE(seq) / 6 > max) {
+        PyErr_Format(PyExc_ValueError, "%s: a flat tuple of at most %d rows of 6", what, max);
+        return -1;
+    }
+    int k = (int)(PyTuple_GET_SIZE(seq) / 6);
+    for (int i = 0; i < k; i++)
+        for (int j = 0; j < 6; j++) {
+            rows[i][j] = PyFloat_AsDouble(PyTuple_GET_ITEM(seq, 6 * i + j));
+            if (rows[i][j] == -1.0 && PyErr_Occurred()) return -1;
+        }
+    *n = k;
+    return 0;
+}
+
+static PyObject *rows_out(double (*rows)[6], int n) {
+    PyObject *t = PyTuple_New(6 * (Py_ssize_t)n);
+    if (t == NULL) return NULL;
+    for (int i = 0; i < n; i++)
+        for (int j = 0; j < 6; j++) {
+            PyObject *x = PyFloat_FromDouble(rows[i][j]);
+            if (x == NULL) {
+                Py_DECREF(t);
+                return NULL;
+            }
+            PyTuple_SET_ITEM(t, 6 * i + j, x);
+        }
+    return t;
+}
+
+/* nav_begin(consts, state, gps_history, estimator_history, noise): the compiled ticks of a
+ * vehicle on sensors start from this state (autopilot.py packs it; layout there). */
+static PyObject *loop_nav_begin(LoopObject *self, PyObject *args) {
+    PyObject *ct, *st, *th, *eh, *noise;
+    if (!PyArg_ParseTuple(args, "OOOOO", &ct, &st, &th, &eh, &noise)) return NULL;
+    double c[NAV_CONSTS], v[NAV_STATE];
+    if (seq_doubles(ct, NAV_CONSTS, c, "nav_begin consts") < 0) return NULL;
+    if (seq_doubles(st, NAV_STATE, v, "nav_begin state") < 0) return NULL;
+    Nav *nv = &self->nav;
+    int k = 0;
+    nv->tick_s = c[k++]; nv->acc_sig = c[k++]; nv->gyr_sig = c[k++];
+    for (int i = 0; i < 3; i++) nv->ab[i] = c[k++];
+    for (int i = 0; i < 3; i++) nv->gb[i] = c[k++];
+    nv->a_gps = c[k++]; nv->q_gps = c[k++]; nv->a_baro = c[k++]; nv->q_baro = c[k++];
+    nv->wh = c[k++]; nv->wv = c[k++]; nv->bw = c[k++]; nv->bn = c[k++]; nv->mn = c[k++];
+    for (int i = 0; i < 3; i++) nv->field[i] = c[k++];
+    nv->baro_div = (long)c[k++]; nv->mag_div = (long)c[k++]; nv->gps_div = (long)c[k++];
+    nv->th_max = (int)c[k++];
+    nv->q_yaw = c[k++]; nv->q_gb = c[k++]; nv->g_dt = c[k++]; nv->noaid = c[k++];
+    nv->two_pi = c[k++];
+    nv->fuse_every = (long)c[k++];
+    nv->eh_max = (int)c[k++];
+    if (nv->th_max < 1 || nv->th_max > NAV_MAXH || nv->eh_max < 1 || nv->eh_max > NAV_MAXH ||
+        nv->baro_div < 1 || nv->mag_div < 1 || nv->gps_div < 1 || nv->fuse_every < 1) {
+        PyErr_SetString(PyExc_ValueError, "nav_begin: history lengths or divisors out of range");
+        return NULL;
+    }
+    k = 0;
+    nv->sticks = (long)v[k++]; nv->has_prev = v[k++] != 0.0;
+    for (int i = 0; i < 3; i++) nv->prev[i] = v[k++];
+    for (int i = 0; i < 3; i++) nv->ge[i] = v[k++];
+    nv->be = v[k++];
+    nv->nk = (Py_ssize_t)v[k++];
+    for (int i = 0; i < 3; i++) nv->dvb[i] = v[k++];
+    for (int i = 0; i < 3; i++) nv->gyr[i] = v[k++];
+    nv->baro_now = v[k++] != 0.0; nv->mag_now = v[k++] != 0.0;
+    nv->baro_alt = v[k++];
+    for (int i = 0; i < 3; i++) nv->mag[i] = v[k++];
+    nv->n_baro = (long)v[k++]; nv->n_mag = (long)v[k++];
+    for (int i = 0; i < 3; i++) nv->pos[i] = v[k++];
+    for (int i = 0; i < 3; i++) nv->vel[i] = v[k++];
+    for (int i = 0; i < 3; i++) nv->bias[i] = v[k++];
+    nv->yaw = v[k++]; nv->gbz = v[k++];
+    for (int i = 0; i < 3; i++) nv->py[i] = v[k++];
+    nv->baro_sum = v[k++]; nv->baro_n = (long)v[k++];
+    nv->eticks = (long)v[k++]; nv->since = (long)v[k++];
+    nv->last_gps_f = v[k++]; nv->last_hgt_f = v[k++];
+    nv->yaw_err = 0.0;
+    if (rows_in(th, nv->th, &nv->th_n, nv->th_max, "nav_begin gps_history") < 0) return NULL;
+    if (rows_in(eh, nv->eh, &nv->eh_n, nv->eh_max, "nav_begin estimator_history") < 0)
+        return NULL;
+    nav_release(self);
+    if (PyObject_GetBuffer(noise, &self->nav_noise, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) < 0)
+        return NULL;
+    if (self->nav_noise.format == NULL || strcmp(self->nav_noise.format, "d") != 0) {
+        PyBuffer_Release(&self->nav_noise);
+        PyErr_SetString(PyExc_TypeError, "nav_begin: noise must be a float64 buffer");
+        return NULL;
+    }
+    self->nav_has_noise = 1;
+    Py_INCREF(noise);
+    self->nav_noise_obj = noise;
+    self->nav_on = 1;
+    Py_RETURN_NONE;
+}
+
+/* nav_state() -> (state, gps_history, estimator_history): as nav_begin takes them. */
+static PyObject *loop_nav_state(LoopObject *self, PyObject *unused) {
+    Nav *nv = &self->nav;
+    double v[NAV_STATE];
+    int k = 0;
+    v[k++] = (double)nv->sticks; v[k++] = nv->has_prev;
+    for (int i = 0; i < 3; i++) v[k++] = nv->prev[i];
+    for (int i = 0; i < 3; i++) v[k++] = nv->ge[i];
+    v[k++] = nv->be;
+    v[k++] = (double)nv->nk;
+    for (int i = 0; i < 3; i++) v[k++] = nv->dvb[i];
+    for (int i = 0; i < 3; i++) v[k++] = nv->gyr[i];
+    v[k++] = nv->baro_now; v[k++] = nv->mag_now;
+    v[k++] = nv->baro_alt;
+    for (int i = 0; i < 3; i++) v[k++] = nv->mag[i];
+    v[k++] = (double)nv->n_baro; v[k++] = (double)nv->n_mag;
+    for (int i = 0; i < 3; i++) v[k++] = nv->pos[i];
+    for (int i = 0; i < 3; i++) v[k++] = nv->vel[i];
+    for (int i = 0; i < 3; i++) v[k++] = nv->bias[i];
+    v[k++] = nv->yaw; v[k++] = nv->gbz;
+    for (int i = 0; i < 3; i++) v[k++] = nv->py[i];
+    v[k++] = nv->baro_sum; v[k++] = (double)nv->baro_n;
+    v[k++] = (double)nv->eticks; v[k++] = (double)nv->since;
+    v[k++] = nv->last_gps_f; v[k++] = nv->last_hgt_f;
+    PyObject *st = dtuple(v, NAV_STATE);
+    if (st == NULL) return NULL;
+    PyObject *th = rows_out(nv->th, nv->th_n);
+    PyObject *eh = th == NULL ? NULL : rows_out(nv->eh, nv->eh_n);
+    if (eh == NULL) {
+        Py_DECREF(st);
+        Py_XDECREF(th);
+        return NULL;
+    }
+    return Py_BuildValue("(NNN)", st, th, eh);
+}
+
+/* nav_off(): the vehicle's ticks no longer sample sensors in C (its state stays with Python). */
+static PyObject *loop_nav_off(LoopObject *self, PyObject *unused) {
+    self->nav_on = 0;
+    nav_release(self);
+    Py_RETURN_NONE;
 }
 
 /* configure_battery((c1, c2, c3, base_a, drain_a, dt, max_as)): the charge counter's model. */
@@ -1077,6 +1430,12 @@ static PyMethodDef loop_methods[] = {
     {"fast_state", (PyCFunction)loop_fast_state, METH_NOARGS,
      "(ticks, now, yaw_sp, yawspeed, was_on_ground, air_speed, thrust, q[4], n, e, d, vn, ve, "
      "vd, roll, pitch, yaw) of the compiled ticks since fast_begin"},
+    {"nav_begin", (PyCFunction)loop_nav_begin, METH_VARARGS,
+     "nav_begin(consts, state, gps_history, estimator_history, noise): compiled ticks of a "
+     "vehicle on sensors"},
+    {"nav_state", (PyCFunction)loop_nav_state, METH_NOARGS,
+     "nav_state() -> (state, gps_history, estimator_history)"},
+    {"nav_off", (PyCFunction)loop_nav_off, METH_NOARGS, "stop sampling sensors in C"},
     {"offboard_tick", (PyCFunction)(void (*)(void))loop_offboard_tick, METH_FASTCALL,
      "offboard_tick(now) -> False (run the Python tick) or True (results in fast_state)"},
     {"reset_position", (PyCFunction)loop_reset_position, METH_NOARGS,

@@ -221,6 +221,8 @@ class SensorSuite:
         self.tick_s = tick_s
         self._rng = np.random.default_rng(seed)
         self._noise: list[float] = []
+        self._noise_arr = np.zeros(0)
+        """The current noise block as float64 (the compiled tick reads it)."""
         self._k = 0
         sqrt_t = math.sqrt(tick_s)
         self._acc_sig = p.accel_noise_density / sqrt_t
@@ -286,11 +288,68 @@ class SensorSuite:
             return garbage
         return wrong  # "wrong"
 
+    # -- the compiled tick (autopilot_emulator/inner_loop.c, Nav) ---------------------------
+    @property
+    def compiled_ok(self) -> bool:
+        """Whether the compiled tick can sample these sensors now (no fault set)."""
+        return all(kind == "ok" for kind in self.faults.values())
+
+    def compiled_noise(self) -> None:
+        """Draw the next noise block now if the current one cannot serve a tick (the compiled
+        tick reads ``_noise_arr`` and declines at its end, as ``_draw`` would draw)."""
+        if self._k + _NOISE_PER_TICK > len(self._noise):
+            self._noise_arr = self._rng.standard_normal(_NOISE_PER_TICK * _BLOCK_TICKS)
+            self._noise = self._noise_arr.tolist()
+            self._k = 0
+
+    def compiled_consts(self) -> tuple[float, ...]:
+        p = self.profile
+        return (self.tick_s, self._acc_sig, self._gyr_sig, *self.accel_bias, *self.gyro_bias,
+                self._a_gps, self._q_gps, self._a_baro, self._q_baro, p.gps_wander_h_m,
+                p.gps_wander_v_m, p.baro_wander_m, p.baro_noise_m, p.mag_noise_gauss,
+                *EARTH_FIELD_NED_GAUSS, float(self._baro_div), float(self._mag_div),
+                float(self._gps_div), float(self.gps_delay_ticks + 1))
+
+    def compiled_state(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
+        """(state, flat GPS history) for the compiled tick; layout in inner_loop.c."""
+        prev = self._prev_vel
+        baro = self.baro_alt_m
+        mag = self.mag_body_gauss
+        state = (float(self.ticks), float(prev is not None), *(prev or (0.0, 0.0, 0.0)),
+                 *self._gps_err, self._baro_err, float(self._k), *self.dvel_body, *self.gyro,
+                 float(baro is not None), float(mag is not None),
+                 baro if baro is not None else 0.0, *(mag or (0.0, 0.0, 0.0)),
+                 float(self.samples["baro"]), float(self.samples["mag"]))
+        hist = tuple(x for row in self._history for x in row)
+        return state, hist
+
+    def load_compiled(self, v: tuple[float, ...], hist: tuple[float, ...]) -> None:
+        """Take back the state after compiled ticks (``compiled_state``'s layout)."""
+        self.ticks = int(v[0])
+        self._prev_vel = (v[2], v[3], v[4]) if v[1] else None
+        self._gps_err = [v[5], v[6], v[7]]
+        self._baro_err = v[8]
+        self._k = int(v[9])
+        self.dvel_body = (v[10], v[11], v[12])
+        self.gyro = (v[13], v[14], v[15])
+        self.baro_alt_m = v[18] if v[16] else None
+        self.mag_body_gauss = (v[19], v[20], v[21]) if v[17] else None
+        if int(v[22]) != self.samples["baro"]:  # the compiled ticks sampled it: the latest
+            self.last_baro_alt_m = v[18]
+        if int(v[23]) != self.samples["mag"]:
+            self.last_mag_gauss = (v[19], v[20], v[21])
+        self.samples["baro"] = int(v[22])
+        self.samples["mag"] = int(v[23])
+        self.gps = None
+        self._history.clear()
+        self._history.extend(hist[i:i + 6] for i in range(0, len(hist), 6))  # type: ignore[misc]
+
     # -- sampling ---------------------------------------------------------------------------
     def _draw(self) -> list[float]:
         k = self._k
         if k + _NOISE_PER_TICK > len(self._noise):
-            self._noise = self._rng.standard_normal(_NOISE_PER_TICK * _BLOCK_TICKS).tolist()
+            self._noise_arr = self._rng.standard_normal(_NOISE_PER_TICK * _BLOCK_TICKS)
+            self._noise = self._noise_arr.tolist()
             k = 0
         self._k = k + _NOISE_PER_TICK
         return self._noise[k:k + _NOISE_PER_TICK]

@@ -274,3 +274,59 @@ def test_scheduled_gust_pushes_the_drone_and_ends() -> None:
     assert [what for _, what in ss.schedule.done] == ["gust (0.0, 8.0, 0.0) m/s", "gust over"]
     with pytest.raises(ScenarioError, match=r"key 'gust\[0\]': wind with the gust beyond"):
         parse_scenario({"name": "s", "gust": [{"north_m_s": 40.0}]}, "x.toml")
+
+
+# -- the compiled tick on sensors ----------------------------------------------------------------
+def _env_episode(fast: bool, faults: tuple[tuple[int, str], ...] = ()) -> tuple[list, int]:
+    """15 Counter3D steps on gps, fast ticks on or off; what came out, and how many ticks the
+    Python estimator ran."""
+    import gymnasium as gym
+
+    import sim_bridge.envs  # noqa: F401 - registers the ids
+    from autopilot_emulator.estimator import NavigationEstimator
+
+    calls = [0]
+    step = NavigationEstimator.step
+
+    def counted(self, *a):  # noqa: ANN001, ANN202
+        calls[0] += 1
+        return step(self, *a)
+
+    env = gym.make("counterdrone/Counter3D-v0", scenario="thesis/ch6-model1", sensors="gps")
+    u = env.unwrapped
+    try:
+        NavigationEstimator.step = counted  # type: ignore[method-assign]
+        env.reset(seed=5)
+        u.ss.sim.fast_ticks = fast
+        rng = np.random.default_rng(0)
+        out = []
+        for k in range(15):
+            for at, unit in faults:
+                if k == at:
+                    u.ss.fault_injector.inject(unit, "off")
+            obs, r, term, trunc, _ = env.step(int(rng.integers(5)))
+            ap = u.ss.learner.autopilot
+            out.append((r, obs["scalars"].tolist(), u.learner_truth(),
+                        ap.estimator.position_velocity(), ap.estimator.yaw,
+                        ap.sensors.dvel_body, ap.sensors.last_baro_alt_m))
+            if term or trunc:
+                env.reset()
+                u.ss.sim.fast_ticks = fast
+    finally:
+        NavigationEstimator.step = step  # type: ignore[method-assign]
+        env.close()
+    return out, calls[0]
+
+
+def test_compiled_ticks_on_sensors_fly_exactly_as_the_python_ticks() -> None:
+    fast, n_fast = _env_episode(True)
+    slow, n_slow = _env_episode(False)
+    assert fast == slow
+    # The compiled tick took the ticks without a GPS sample or a fusion (9 in 10 at 5 Hz).
+    assert n_fast < 0.2 * n_slow
+
+
+def test_compiled_ticks_hand_a_faulted_sensor_to_python_and_still_agree() -> None:
+    fast, _ = _env_episode(True, faults=((4, "mag"), (8, "gps")))
+    slow, _ = _env_episode(False, faults=((4, "mag"), (8, "gps")))
+    assert fast == slow
