@@ -660,7 +660,10 @@ def main_train(
     demonstrations: Transitions | None = None,
 ) -> int:
     """``counterdrone train``: parse ``argv``, train in ``make_env(scenario)``; exit status."""
-    args = vars(build_train_parser().parse_args(argv))
+    parser = build_train_parser()
+    args = vars(parser.parse_args(argv))
+    if "total_steps" in args and args["total_steps"] <= 0:
+        parser.error(f"--steps must be > 0, got {args['total_steps']}")
     out: Path = args.pop("out")
     as_json = args.pop("json")
     cfg_file = args.pop("config")
