@@ -18,10 +18,13 @@ every ``int(target_update)`` gradient steps.
 
 from __future__ import annotations
 
+import contextlib
 import copy
-from collections.abc import Mapping
+import ctypes
+import platform
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
 import gymnasium as gym
 import numpy as np
@@ -29,8 +32,80 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from agents.networks import JNN, NetworkConfig, build_jnn
+from agents.networks import JNN, NetworkConfig, build_jnn, count_parameters
 from agents.replay import Batch, ReplayBuffer
+
+Precision = Literal["auto", "fp32", "bf16"]
+MIN_BF16_GEMM_ROWS = 33
+"""Rows the bf16 dense pass is padded to at least: on the dev CPU (oneDNN, AMX) a bf16 GEMM of
+32 x 33,732 by 33,732 x 256 took 7.5-11 ms and the same with 33 or more rows 2.5 ms."""
+
+
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD, _M_MMAP_MAX = -1, -3, -4  # glibc mallopt parameters
+_GLIBC_MMAP_MAX = 65536  # glibc's default M_MMAP_MAX
+_heap_state: dict[str, Any] = {}
+
+
+@contextlib.contextmanager
+def reuse_heap() -> Iterator[None]:
+    """Serve every allocation from glibc's heap inside the block (no fresh mmap).
+
+    A learning step allocates tensors of the dense1 weight's size (the fp32 gradient, 34 MB
+    for Model-1) above glibc's largest mmap threshold (32 MB): each is a fresh mapping whose
+    pages fault in on first touch (on the dev VM 12-15 ms per 34 MB, more than the arithmetic).
+    Inside the block they come from the heap and are reused step after step; outside it the
+    mmap threshold is 32 MB and up to 256 MB of free heap is kept. No-op without glibc.
+    """
+    if "libc" not in _heap_state:
+        libc = None
+        if platform.system() == "Linux" and platform.libc_ver()[0] == "glibc":
+            with contextlib.suppress(OSError, AttributeError):
+                libc = ctypes.CDLL("libc.so.6")
+                libc.mallopt(_M_MMAP_THRESHOLD, 32 << 20)
+                libc.mallopt(_M_TRIM_THRESHOLD, 256 << 20)
+        _heap_state["libc"] = libc
+    libc = _heap_state["libc"]
+    if libc is None:
+        yield
+        return
+    libc.mallopt(_M_MMAP_MAX, 0)
+    try:
+        yield
+    finally:
+        libc.mallopt(_M_MMAP_MAX, _GLIBC_MMAP_MAX)
+
+
+def bf16_supported() -> bool:
+    """Whether this CPU has native bf16 arithmetic (AVX512-BF16 or AMX tiles) for oneDNN."""
+    cpu = getattr(torch, "cpu", None)
+    checks = ("_is_avx512_bf16_supported", "_is_amx_tile_supported")
+    return any(bool(getattr(cpu, name, lambda: False)()) for name in checks)
+
+
+AUTO_BF16_MIN_PARAMETERS = 1_000_000
+"""'auto' picks bf16 from this network size on: on the 2-core dev CPU a step of the 0.2 M and
+0.74 M parameter JNNs (20x20, 30x100 images) gained 10-17 % in bf16, within the machine's noise
+and not worth the rounding; the 2.1 M one 26 %, Model-1 (8.8 M) ~1.6x (``bench --learner``)."""
+
+
+def resolve_precision(
+    precision: str, n_parameters: int | None = None
+) -> Literal["fp32", "bf16"]:
+    """The arithmetic a ``precision`` setting runs: 'auto' is bf16 where ``bf16_supported``
+    and the network has at least ``AUTO_BF16_MIN_PARAMETERS`` (when given), else fp32; 'bf16'
+    on a CPU without bf16 is an error (it would be emulated, slower than fp32)."""
+    if precision == "fp32":
+        return "fp32"
+    if precision == "auto":
+        if n_parameters is not None and n_parameters < AUTO_BF16_MIN_PARAMETERS:
+            return "fp32"
+        return "bf16" if bf16_supported() else "fp32"
+    if precision == "bf16":
+        if not bf16_supported():
+            raise ValueError("precision 'bf16' needs a CPU with AVX512-BF16 or AMX; "
+                             "use 'auto' or 'fp32'")
+        return "bf16"
+    raise ValueError(f"unknown precision {precision!r} (auto, fp32, bf16)")
 
 
 @dataclass(frozen=True)
@@ -86,6 +161,10 @@ class DQNConfig:
     """Clip the gradient's global norm to this value (None: no clipping, as keras-rl)."""
     frozen_layers: tuple[str, ...] = ()
     """JNN layers kept fixed (transfer learning; the thesis froze 'head')."""
+    precision: Precision = "auto"
+    """Learner arithmetic: 'fp32' (the reference), 'bf16' (autocast, fp32 weights and Adam) or
+    'auto' (bf16 where the CPU has AVX512-BF16/AMX and the JNN has >= 1 M parameters, else
+    fp32). Acting is fp32 on every path; checkpoints are the same on both."""
 
 
 def td_targets(
@@ -171,9 +250,15 @@ class DQNAgent:
         self.network_config = network or NetworkConfig()
         torch.manual_seed(seed)
         self.q: JNN = build_jnn(observation_space, action_space, self.network_config)
+        self.precision = resolve_precision(self.config.precision, count_parameters(self.q))
+        """The arithmetic the learner runs ('fp32' or 'bf16'), ``config.precision`` resolved."""
         self.target: JNN = copy.deepcopy(self.q)
         self.target.requires_grad_(False)
         self.n_actions = self.q.n_actions
+        self._online_params: list[torch.Tensor] = list(self.q.parameters())
+        self._target_params: list[torch.Tensor] = list(self.target.parameters())
+        self.last_q_dtype: torch.dtype | None = None
+        """dtype of Q(s, .) inside the last training step (bf16 on the bf16 path)."""
         self.gradient_steps = 0
         self.frozen: tuple[str, ...] = ()
         self.optimizer = self.make_optimizer()
@@ -229,6 +314,45 @@ class DQNAgent:
             q_online = self.q(image, scal) if self.config.double else q_target
         return q_online, q_target
 
+    def _forward_bf16(
+        self, batch: Batch, images: list[np.ndarray], scalars: list[np.ndarray]
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Q(s, .) (with grad), online and target Q of the next states, in bf16 autocast.
+
+        The same quantities as the fp32 path, computed in fewer passes: the online net's
+        dense layers take the current and next-state rows in one GEMM (the dense1 weight,
+        ~34 MB in fp32, is cast and read once per step instead of twice), the next-state rows
+        detached; the target's dense pass is padded to ``MIN_BF16_GEMM_ROWS``. Returned fp32.
+        """
+        image = torch.as_tensor(np.concatenate(images) if len(images) > 1 else images[0])
+        scal = torch.as_tensor(np.concatenate(scalars) if len(scalars) > 1 else scalars[0])
+        cur_image, cur_scal = obs_to_tensors({"image": batch.image, "scalars": batch.scalars}, True)
+        b, n = cur_image.shape[0], image.shape[0]
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            # The grad pass first: autocast caches the bf16 casts of the online weights within
+            # this block, and a cast cached under no_grad would carry no gradient.
+            feats = self.q.features_patches(cur_image)
+            with torch.no_grad():
+                feats_t = self.target.features_patches(image)
+                pad = max(0, MIN_BF16_GEMM_ROWS - n)
+                if pad:
+                    feats_t = torch.cat((feats_t, feats_t.new_zeros(pad, feats_t.shape[1])))
+                    scal_t = torch.cat((scal, scal.new_zeros(pad, scal.shape[1])))
+                else:
+                    scal_t = scal
+                q_target = self.target.q_from_features(feats_t, scal_t)[:n]
+                feats_next = self.q.features_patches(image) if self.config.double else None
+            if feats_next is None:
+                q_cur = self.q.q_from_features(feats, cur_scal)
+                q_online = q_target
+            else:
+                both = self.q.q_from_features(
+                    torch.cat((feats, feats_next)), torch.cat((cur_scal, scal))
+                )
+                q_cur, q_online = both[:b], both[b:].detach()
+        self.last_q_dtype = q_cur.dtype
+        return q_cur.float(), q_online.float(), q_target.float()
+
     def compute_loss(self, batch: Batch) -> tuple[torch.Tensor, TrainStats]:
         """Loss of a batch and its statistics (no optimizer step)."""
         cfg = self.config
@@ -244,8 +368,11 @@ class DQNAgent:
         if use_n:
             images.append(batch.next_image_n)
             scalars.append(batch.next_scalars_n)
-        q_online_next, q_target_next = self._bootstrap_q(images, scalars)
-        q_all = self.q(*obs_to_tensors({"image": batch.image, "scalars": batch.scalars}, True))
+        if self.precision == "bf16":
+            q_all, q_online_next, q_target_next = self._forward_bf16(batch, images, scalars)
+        else:
+            q_online_next, q_target_next = self._bootstrap_q(images, scalars)
+            q_all = self.q(*obs_to_tensors({"image": batch.image, "scalars": batch.scalars}, True))
         q_sa = q_all.gather(1, actions.view(-1, 1)).squeeze(1)
 
         def target(part: int, rewards: np.ndarray, discounts: np.ndarray) -> torch.Tensor:
@@ -306,7 +433,10 @@ class DQNAgent:
     def update_target(self) -> None:
         """Soft update each step (target_update < 1) or hard copy every int(target_update)."""
         tu = self.config.target_update
-        if tu < 1.0:
+        if tu < 1.0 and self.precision == "bf16":
+            with torch.no_grad():  # the same lerp as soft_update, one call over all tensors
+                torch._foreach_lerp_(self._target_params, self._online_params, tu)
+        elif tu < 1.0:
             soft_update(self.target, self.q, tu)
         elif self.gradient_steps % int(tu) == 0:
             hard_update(self.target, self.q)
@@ -314,7 +444,8 @@ class DQNAgent:
     def learn(self, memory: ReplayBuffer, rng: np.random.Generator, step: int) -> TrainStats:
         """Sample a batch, take a gradient step and refresh the sampled rows' priorities."""
         batch = memory.sample(self.config.batch_size, rng, step)
-        stats = self.train_step(batch)
+        with reuse_heap() if self.precision == "bf16" else contextlib.nullcontext():
+            stats = self.train_step(batch)
         memory.update_priorities(batch.indices, stats.td_errors)
         return stats
 

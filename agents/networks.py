@@ -24,6 +24,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 from torch import nn
+from torch.nn import functional as F
 
 DuelingType = Literal["avg", "max", "naive"]
 ConvLayout = Literal["channels_first", "thesis_keras"]
@@ -106,6 +107,10 @@ class JNN(nn.Module):
 
     def forward(self, image: torch.Tensor, scalars: torch.Tensor) -> torch.Tensor:
         """Q-values (B, n_actions) for a batch of observations."""
+        return self.q_from_features(self.features(image), scalars)
+
+    def features(self, image: torch.Tensor) -> torch.Tensor:
+        """The flattened conv2 features (B, n_features) of a batch of images."""
         x = image.float()
         if x.dim() == 3:
             x = x.unsqueeze(1)
@@ -113,7 +118,39 @@ class JNN(nn.Module):
         if self.config.conv_layout == "thesis_keras":
             x = x.permute(0, 3, 1, 2)
         x = torch.relu(self.conv2(x))
-        x = torch.cat((x.flatten(1), scalars.float()), dim=1)
+        return x.flatten(1)
+
+    def features_patches(self, image: torch.Tensor) -> torch.Tensor:
+        """``features`` computed for bf16 autocast: the same function, conv1 (kernel = stride
+        = 4, 'valid') as one GEMM over the image's non-overlapping 4x4 patches (cut from the
+        uint8 image, the scale folded into the weight), its output channels-last into conv2.
+
+        On the dev CPU this took a third of the time of oneDNN's 1-channel convolution and the
+        layout conversions around it (forward and backward).
+        """
+        x = image if image.dim() == 4 else image.unsqueeze(1)
+        b, c, h, w = x.shape
+        h1, w1 = (h - 4) // 4 + 1, (w - 4) // 4 + 1
+        dtype = torch.float32
+        if torch.is_autocast_enabled("cpu"):  # cast the contiguous image, then cut patches
+            dtype = torch.get_autocast_dtype("cpu")
+        patches = (
+            x.to(dtype)[:, :, : 4 * h1, : 4 * w1]
+            .reshape(b, c, h1, 4, w1, 4)
+            .permute(0, 2, 4, 1, 3, 5)  # (B, h1, w1, C, 4, 4): the weight's (C, kh, kw) order
+            .reshape(b * h1 * w1, c * 16)
+        )
+        weight = self.conv1.weight.reshape(self.conv1.out_channels, c * 16)
+        y = F.linear(patches, weight * self.config.image_scale, self.conv1.bias)
+        y = torch.relu_(y).reshape(b, h1, w1, -1).permute(0, 3, 1, 2)  # NCHW view of NHWC
+        if self.config.conv_layout == "thesis_keras":
+            y = y.permute(0, 3, 1, 2)
+        return torch.relu_(self.conv2(y).contiguous()).flatten(1)
+
+    def q_from_features(self, features: torch.Tensor, scalars: torch.Tensor) -> torch.Tensor:
+        """Q-values (B, n_actions) from ``features`` rows and their scalars: the dense layers
+        and the head. Under autocast the concatenation takes the features' dtype."""
+        x = torch.cat((features, scalars.to(features.dtype)), dim=1)
         x = torch.relu(self.dense1(x))
         x = torch.relu(self.dense2(x))
         x = torch.relu(self.dense3(x))

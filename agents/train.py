@@ -396,7 +396,11 @@ def train(
                                                    tensorboard=False))
     if resume:
         payload = load_checkpoint(last_path)
-        if payload["requested"] != requested:
+        saved = payload["requested"]
+        legacy_fp32 = "precision" not in saved.get("dqn", {})
+        if legacy_fp32:  # a run from before dqn.precision learnt in fp32 and resumes so
+            saved = {**saved, "dqn": {**saved["dqn"], "precision": requested["dqn"]["precision"]}}
+        if saved != requested:
             raise ValueError(f"{out}: resuming with another config than the run was started with")
         config = dataclasses.replace(
             config_from_dict(TrainConfig, payload["config"]),
@@ -404,6 +408,10 @@ def train(
             progress=config.progress,
             tensorboard=config.tensorboard,
         )
+        if legacy_fp32:
+            config = dataclasses.replace(
+                config, dqn=dataclasses.replace(config.dqn, precision="fp32")
+            )
         demos = None
     else:
         parts = [d for d in (demonstrations, _transfer_demonstrations(config)) if d]

@@ -204,3 +204,83 @@ def bench(steps: int = 30, vector_steps: int = 20, only: list[str] | None = None
         envs["Counter3D+sensors"]["ratio_to_Counter3D"] = (
             envs["Counter3D+sensors"]["env_steps_per_s"] / envs["Counter3D"]["env_steps_per_s"])
     return out
+
+
+# ------------------------------------------------------------------------------ the learner
+def _learner_setup(precision: str, image_shape: tuple[int, int], n_scalars: int,
+                   n_actions: int, rows: int, seed: int) -> tuple[Any, Any, np.random.Generator]:
+    """A Model-1 agent (the thesis config: DDQN, dueling 'avg', batch 32, Adam, tau) of
+    ``precision`` and a prioritized memory of ``rows`` random transitions."""
+    from agents.dqn import DQNAgent, DQNConfig
+    from agents.networks import NetworkConfig
+    from agents.replay import ReplayConfig, make_replay
+
+    space = gym.spaces.Dict({
+        "image": gym.spaces.Box(0, 255, image_shape, np.uint8),
+        "scalars": gym.spaces.Box(-1000.0, 1000.0, (n_scalars,), np.float32),
+    })
+    agent = DQNAgent(space, gym.spaces.Discrete(n_actions), NetworkConfig(dueling=True),
+                     DQNConfig(double=True, precision=precision), seed=seed)  # type: ignore[arg-type]
+    memory = make_replay(ReplayConfig(prioritized=True), image_shape, n_scalars)
+    rng = np.random.default_rng(seed)
+    for i in range(rows):
+        image = rng.integers(0, 256, image_shape, dtype=np.uint8)
+        nxt = rng.integers(0, 256, image_shape, dtype=np.uint8)
+        memory.add(image, rng.normal(size=n_scalars).astype(np.float32),
+                   int(rng.integers(n_actions)), float(rng.normal()), nxt,
+                   rng.normal(size=n_scalars).astype(np.float32), bool(rng.random() < 0.05),
+                   False, i // 60)
+    return agent, memory, rng
+
+
+def bench_learner(steps: int = 10, rounds: int = 5, image_shape: tuple[int, int] = (144, 256),
+                  n_scalars: int = 4, n_actions: int = 5, rows: int = 1000, seed: int = 0
+                  ) -> dict[str, Any]:
+    """Gradient steps per second of the fp32 reference and the default learner (``precision``
+    'auto'), Model-1 network and batch by default, measured in one run: ``rounds`` rounds of
+    ``steps`` ``learn`` calls (sample, forward, backward, Adam, target update, priorities),
+    the two paths alternating; per path the median round. The rate is per second of this
+    process's CPU time (the machines are shared; the learner runs one torch thread, as
+    training does); ``wall_gradient_steps_per_s`` is the same from the wall clock."""
+    import torch
+
+    from agents.networks import count_parameters
+    from agents.train import TrainConfig
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(max(1, TrainConfig().torch_threads))
+    try:
+        paths = {name: _learner_setup(precision, image_shape, n_scalars, n_actions, rows, seed)
+                 for name, precision in (("reference", "fp32"), ("default", "auto"))}
+        cpu: dict[str, list[float]] = {name: [] for name in paths}
+        wall: dict[str, list[float]] = {name: [] for name in paths}
+        for agent, memory, rng in paths.values():
+            for _ in range(2):  # warm-up: first-call allocations and oneDNN kernel set-up
+                agent.learn(memory, rng, 1000)
+        for _ in range(rounds):
+            for name, (agent, memory, rng) in paths.items():
+                c, w = time.process_time(), time.perf_counter()
+                for _ in range(steps):
+                    agent.learn(memory, rng, 1000)
+                cpu[name].append(time.process_time() - c)
+                wall[name].append(time.perf_counter() - w)
+    finally:
+        torch.set_num_threads(threads)
+    out: dict[str, Any] = {
+        "network": {"image_shape": list(image_shape), "n_scalars": n_scalars,
+                    "n_actions": n_actions,
+                    "parameters": count_parameters(paths["reference"][0].q),
+                    "batch_size": paths["reference"][0].config.batch_size},
+        "steps_per_round": steps, "rounds": rounds, "torch_threads": TrainConfig().torch_threads,
+    }
+    for name, (agent, _, _) in paths.items():
+        out[name] = {
+            "precision": agent.precision,
+            "gradient_steps_per_s": steps / float(np.median(cpu[name])),
+            "wall_gradient_steps_per_s": steps / float(np.median(wall[name])),
+        }
+    out["default"]["requested"] = "auto"
+    out["ratio"] = out["default"]["gradient_steps_per_s"] / out["reference"]["gradient_steps_per_s"]
+    out["wall_ratio"] = (out["default"]["wall_gradient_steps_per_s"]
+                         / out["reference"]["wall_gradient_steps_per_s"])
+    return {"learner": out}

@@ -212,8 +212,20 @@ def _cmd_baseline(args: argparse.Namespace) -> int:
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
-    from scenarios.bench import bench
+    from scenarios.bench import bench, bench_learner
 
+    if args.learner:
+        result = bench_learner(steps=args.learner_steps, rounds=args.rounds)
+        if not args.json:
+            r = result["learner"]
+            print(f"learner, Model-1 JNN ({r['network']['parameters']:,} parameters, batch "
+                  f"{r['network']['batch_size']}, {r['torch_threads']} torch thread): "
+                  f"reference fp32 {r['reference']['gradient_steps_per_s']:.2f} gradient "
+                  f"steps/s, default {r['default']['precision']} "
+                  f"{r['default']['gradient_steps_per_s']:.2f}; ratio {r['ratio']:.2f} "
+                  f"(CPU time; wall clock {r['wall_ratio']:.2f})")
+        emit_json(result, print_it=args.json)
+        return 0
     result = bench(args.steps, args.vector_steps, args.env)
     if not args.json:
         pf = result["per_frame"]
@@ -476,6 +488,13 @@ def build_parser() -> argparse.ArgumentParser:
                    choices=["Navigation", "Counter2D", "Counter3D", "Counter3D+detector",
                             "Counter3D+sensors"],
                    help="only these environments (repeatable)")
+    p.add_argument("--learner", action="store_true",
+                   help="benchmark the learner instead: gradient steps per second of the fp32 "
+                   "reference and the default path on the Model-1 network, in one run")
+    p.add_argument("--learner-steps", type=int, default=10,
+                   help="gradient steps per round and path (--learner)")
+    p.add_argument("--rounds", type=int, default=5,
+                   help="rounds, the two paths alternating (--learner)")
     p.add_argument("--json", action="store_true", help="print one JSON object as last line")
     p.set_defaults(func=_cmd_bench)
 
