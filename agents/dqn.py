@@ -373,6 +373,7 @@ class DQNAgent:
         else:
             q_online_next, q_target_next = self._bootstrap_q(images, scalars)
             q_all = self.q(*obs_to_tensors({"image": batch.image, "scalars": batch.scalars}, True))
+            self.last_q_dtype = q_all.dtype
         q_sa = q_all.gather(1, actions.view(-1, 1)).squeeze(1)
 
         def target(part: int, rewards: np.ndarray, discounts: np.ndarray) -> torch.Tensor:

@@ -1,0 +1,224 @@
+"""Learner precision (dqn.precision): the bf16 path against the fp32 reference, the CPU
+capability fallback, checkpoints on either path, and ``bench --learner``'s JSON."""
+
+from __future__ import annotations
+
+import functools
+import json
+from collections.abc import Iterator
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+import agents.dqn as dqn_module
+from agents.dqn import DQNAgent, DQNConfig, bf16_supported, resolve_precision
+from agents.networks import JNN, NetworkConfig, count_parameters
+from agents.replay import Batch, ReplayConfig, make_replay
+from agents.testing import torch_threads
+
+needs_bf16 = pytest.mark.skipif(not bf16_supported(), reason="CPU without AVX512-BF16/AMX")
+
+
+@pytest.fixture(autouse=True)
+def _one_torch_thread() -> Iterator[None]:
+    with torch_threads(1):
+        yield
+
+
+def _space(image_shape: tuple[int, ...], n_scalars: int = 2) -> gym.spaces.Dict:
+    return gym.spaces.Dict({
+        "image": gym.spaces.Box(0, 255, image_shape, np.uint8),
+        "scalars": gym.spaces.Box(-10.0, 10.0, (n_scalars,), np.float32),
+    })
+
+
+def _batch(image_shape: tuple[int, ...], n: int = 16, seed: int = 0) -> Batch:
+    """A random batch; next-state and n-step next-state images differ."""
+    rng = np.random.default_rng(seed)
+
+    def images() -> np.ndarray:
+        return rng.integers(0, 256, (n, *image_shape), dtype=np.uint8)
+
+    def scalars() -> np.ndarray:
+        return rng.normal(size=(n, 2)).astype(np.float32)
+
+    return Batch(
+        indices=np.arange(n), image=images(), scalars=scalars(),
+        actions=rng.integers(0, 4, n), rewards=rng.normal(size=n).astype(np.float32),
+        next_image=images(), next_scalars=scalars(),
+        discounts=np.where(rng.random(n) < 0.2, 0.0, 0.99).astype(np.float32),
+        rewards_n=rng.normal(size=n).astype(np.float32), next_image_n=images(),
+        next_scalars_n=scalars(), discounts_n=np.full(n, 0.99**3, np.float32),
+        is_demo=rng.random(n) < 0.5, weights=rng.uniform(0.3, 1.0, n).astype(np.float32),
+    )
+
+
+def _pair(config: DQNConfig, image_shape: tuple[int, ...] = (36, 64),
+          network: NetworkConfig | None = None) -> tuple[DQNAgent, DQNAgent]:
+    """fp32 and bf16 agents with the same initial weights."""
+    space, actions = _space(image_shape), gym.spaces.Discrete(4)
+    ref = DQNAgent(space, actions, network, DQNConfig(**{**config.__dict__, "precision": "fp32"}))
+    fast = DQNAgent(space, actions, network, DQNConfig(**{**config.__dict__, "precision": "bf16"}))
+    fast.load_state_dict(ref.state_dict())
+    return ref, fast
+
+
+def test_resolve_precision_auto_and_explicit(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(dqn_module, "bf16_supported", lambda: True)
+    assert resolve_precision("auto", 8_787_814) == "bf16"
+    assert resolve_precision("auto", 218_982) == "fp32"  # below AUTO_BF16_MIN_PARAMETERS
+    assert resolve_precision("auto") == "bf16"
+    assert resolve_precision("bf16", 10) == "bf16"
+    assert resolve_precision("fp32", 8_787_814) == "fp32"
+    with pytest.raises(ValueError, match="unknown precision"):
+        resolve_precision("fp16")
+
+
+def test_cpu_without_bf16_falls_back_to_fp32(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(dqn_module, "bf16_supported", lambda: False)
+    assert resolve_precision("auto", 8_787_814) == "fp32"
+    with pytest.raises(ValueError, match="AVX512-BF16 or AMX"):
+        resolve_precision("bf16")
+    space = _space((72, 128))  # 2.1 M parameters: bf16 under 'auto' where the CPU has it
+    agent = DQNAgent(space, gym.spaces.Discrete(4), config=DQNConfig(precision="auto"))
+    assert count_parameters(agent.q) >= dqn_module.AUTO_BF16_MIN_PARAMETERS
+    assert agent.precision == "fp32"
+    agent.train_step(_batch((72, 128), n=4))
+    assert agent.last_q_dtype == torch.float32
+
+
+@needs_bf16
+def test_precision_option_is_honoured() -> None:
+    ref, fast = _pair(DQNConfig())
+    assert (ref.precision, fast.precision) == ("fp32", "bf16")
+    batch = _batch((36, 64))
+    ref.train_step(batch)
+    fast.train_step(batch)
+    assert ref.last_q_dtype == torch.float32
+    assert fast.last_q_dtype == torch.bfloat16  # Q(s, .) inside the step
+    # fp32 master weights, Adam state and target on the bf16 path too
+    assert all(p.dtype == torch.float32 for p in fast.q.parameters())
+    assert all(p.dtype == torch.float32 for p in fast.target.parameters())
+    state = fast.optimizer.state_dict()["state"]
+    assert all(s["exp_avg"].dtype == torch.float32 for s in state.values())
+    space = _space((72, 128))
+    assert DQNAgent(space, gym.spaces.Discrete(4)).precision == "bf16"  # default: 'auto'
+
+
+@needs_bf16
+@pytest.mark.parametrize("config", [
+    DQNConfig(),
+    DQNConfig(double=False),
+    DQNConfig(n_step_td=True),
+    DQNConfig(dqfd=True),
+], ids=["ddqn", "dqn", "n_step", "dqfd"])
+def test_bf16_loss_close_to_fp32_on_the_same_batch(config: DQNConfig) -> None:
+    ref, fast = _pair(config, network=NetworkConfig(dueling=True))
+    batch = _batch((36, 64))
+    loss_ref, stats_ref = ref.compute_loss(batch)
+    loss_fast, stats_fast = fast.compute_loss(batch)
+    assert loss_fast.dtype == torch.float32
+    assert loss_fast.item() == pytest.approx(loss_ref.item(), rel=2e-2, abs=1e-3)
+    assert stats_fast.mean_q == pytest.approx(stats_ref.mean_q, rel=2e-2, abs=2e-3)
+    np.testing.assert_allclose(stats_fast.td_errors, stats_ref.td_errors, rtol=2e-2, atol=5e-3)
+    # every trainable weight gets a gradient, pointing where the fp32 one does
+    loss_ref.backward()
+    loss_fast.backward()
+    for (name, p_ref), p_fast in zip(ref.q.named_parameters(), fast.q.parameters(), strict=True):
+        assert p_fast.grad is not None, name
+        assert p_ref.grad is not None
+        cos = torch.nn.functional.cosine_similarity(
+            p_ref.grad.flatten(), p_fast.grad.flatten(), dim=0)
+        assert cos.item() > 0.99, name
+
+
+@needs_bf16
+def test_bf16_training_tracks_fp32_over_steps() -> None:
+    """50 steps on the same uniformly sampled batches (prioritized sampling would follow each
+    path's own TD errors): the two nets' Q-values stay close."""
+    ref, fast = _pair(DQNConfig())
+    start, _ = _pair(DQNConfig())  # the initial weights (seed 0), for how far Q moved
+    mem_cfg = ReplayConfig(capacity=400, prioritized=False)
+    memories, rngs = [], []
+    for _ in range(2):
+        mem = make_replay(mem_cfg, (36, 64), 2)
+        rng = np.random.default_rng(3)
+        for _ in range(300):
+            img = rng.integers(0, 256, (36, 64), dtype=np.uint8)
+            mem.add(img, rng.normal(size=2).astype(np.float32), int(rng.integers(4)),
+                    float(rng.normal()), img, rng.normal(size=2).astype(np.float32),
+                    bool(rng.random() < 0.1), False)
+        memories.append(mem)
+        rngs.append(np.random.default_rng(5))
+    for _ in range(50):
+        ref.learn(memories[0], rngs[0], 10)
+        fast.learn(memories[1], rngs[1], 10)
+    probe = _batch((36, 64), n=32, seed=9)
+    probe_in = (torch.as_tensor(probe.image), torch.as_tensor(probe.scalars))
+    with torch.no_grad():
+        q_start = start.q(*probe_in)
+        q_ref, q_fast = ref.q(*probe_in), fast.q(*probe_in)
+    moved = (q_ref - q_start).norm().item()
+    apart = (q_fast - q_ref).norm().item()
+    assert apart < 0.2 * moved  # measured 0.16 apart of 1.53 moved (0.10)
+    assert fast.gradient_steps == ref.gradient_steps == 50
+
+
+@pytest.mark.parametrize("shape,layout", [
+    ((144, 256), "channels_first"), ((30, 100), "thesis_keras"), ((2, 30, 101), "channels_first"),
+])
+def test_patch_gemm_features_equal_conv_features(shape: tuple[int, ...], layout: str) -> None:
+    torch.manual_seed(0)
+    net = JNN(shape, 3, 4, NetworkConfig(conv_layout=layout))  # type: ignore[arg-type]
+    image = torch.randint(0, 256, (3, *shape), dtype=torch.uint8)
+    np.testing.assert_allclose(net.features_patches(image).detach().numpy(),
+                               net.features(image).detach().numpy(), rtol=1e-5, atol=1e-5)
+
+
+@needs_bf16
+def test_checkpoints_load_on_either_path() -> None:
+    ref, fast = _pair(DQNConfig())
+    batch = _batch((36, 64))
+    fast.train_step(batch)
+    ref.train_step(batch)
+    ref_from_fast = DQNAgent(_space((36, 64)), gym.spaces.Discrete(4),
+                             config=DQNConfig(precision="fp32"))
+    ref_from_fast.load_state_dict(fast.state_dict())
+    fast_from_ref = DQNAgent(_space((36, 64)), gym.spaces.Discrete(4),
+                             config=DQNConfig(precision="bf16"))
+    fast_from_ref.load_state_dict(ref.state_dict())
+    obs = {"image": batch.image[0], "scalars": batch.scalars[0]}
+    np.testing.assert_array_equal(ref_from_fast.q_values(obs), fast.q_values(obs))
+    np.testing.assert_array_equal(fast_from_ref.q_values(obs), ref.q_values(obs))
+    for a, b in zip(ref_from_fast.target.parameters(), fast.target.parameters(), strict=True):
+        assert torch.equal(a, b)
+
+
+def test_reuse_heap_is_reentrant_and_harmless() -> None:
+    with dqn_module.reuse_heap():
+        with dqn_module.reuse_heap():
+            x = torch.ones(9_000_000)
+        assert float(x.sum()) == 9_000_000.0
+
+
+def test_bench_learner_json_shape(monkeypatch: pytest.MonkeyPatch,
+                                  capsys: pytest.CaptureFixture[str]) -> None:
+    import scenarios.bench as bench
+    from scenarios.cli import main
+
+    tiny = functools.partial(bench.bench_learner, image_shape=(20, 20), rows=40)
+    monkeypatch.setattr(bench, "bench_learner", tiny)
+    assert main(["bench", "--learner", "--json", "--learner-steps", "2", "--rounds", "2"]) == 0
+    result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    learner = result["learner"]
+    assert set(learner) >= {"reference", "default", "ratio", "network"}
+    assert learner["reference"]["precision"] == "fp32"
+    assert learner["default"]["precision"] in ("fp32", "bf16")
+    for path in ("reference", "default"):
+        assert learner[path]["gradient_steps_per_s"] > 0
+    assert learner["ratio"] == pytest.approx(learner["default"]["gradient_steps_per_s"]
+                                             / learner["reference"]["gradient_steps_per_s"])
+    assert learner["network"]["image_shape"] == [20, 20]
+    assert learner["network"]["batch_size"] == 32
