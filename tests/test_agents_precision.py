@@ -3,9 +3,11 @@ capability fallback, checkpoints on either path, and ``bench --learner``'s JSON.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import json
 from collections.abc import Iterator
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -222,3 +224,26 @@ def test_bench_learner_json_shape(monkeypatch: pytest.MonkeyPatch,
                                              / learner["reference"]["gradient_steps_per_s"])
     assert learner["network"]["image_shape"] == [20, 20]
     assert learner["network"]["batch_size"] == 32
+
+
+def test_run_from_before_the_precision_option_resumes_in_fp32(tmp_path: Any) -> None:
+    """A last checkpoint whose config has no dqn.precision (written before the option) resumes
+    with the default config, in fp32 as it was trained."""
+    from agents.checkpoint import CHECKPOINT_DIR, LAST, load_checkpoint, save_checkpoint
+    from agents.testing import GridChaseEnv
+    from agents.train import TrainConfig, train
+
+    cfg = TrainConfig(scenario="grid", total_steps=120, seed=1, eval_interval=0,
+                      eval_episodes=2, checkpoint_interval=60, progress=False,
+                      dqn=DQNConfig(batch_size=8, precision="fp32"),
+                      replay=ReplayConfig(capacity=300))
+    out = tmp_path / "run"
+    train(GridChaseEnv, dataclasses.replace(cfg, total_steps=80), out)
+    last = out / CHECKPOINT_DIR / LAST
+    payload = load_checkpoint(last)
+    for key in ("requested", "config"):
+        del payload[key]["dqn"]["precision"]
+    save_checkpoint(last, payload)
+    resumed = train(GridChaseEnv, dataclasses.replace(cfg, dqn=DQNConfig(batch_size=8)), out)
+    assert resumed.steps == 120
+    assert resumed.agent.config.precision == "fp32"
