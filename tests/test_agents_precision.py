@@ -170,6 +170,7 @@ def test_bf16_training_tracks_fp32_over_steps() -> None:
 
 @pytest.mark.parametrize("shape,layout", [
     ((144, 256), "channels_first"), ((30, 100), "thesis_keras"), ((2, 30, 101), "channels_first"),
+    ((2, 31, 100), "channels_first"), ((30, 102), "channels_first"),
 ])
 def test_patch_gemm_features_equal_conv_features(shape: tuple[int, ...], layout: str) -> None:
     torch.manual_seed(0)
