@@ -233,49 +233,80 @@ def _learner_setup(precision: str, image_shape: tuple[int, int], n_scalars: int,
     return agent, memory, rng
 
 
+def _learner_worker(conn: Any, precision: str, image_shape: tuple[int, int], n_scalars: int,
+                    n_actions: int, rows: int, seed: int, threads: int) -> None:
+    """One path of ``bench_learner`` in its own process: on each message ``steps``, that many
+    ``learn`` calls; answers (CPU seconds, wall seconds). Sends its precision first."""
+    import torch
+
+    torch.set_num_threads(threads)
+    agent, memory, rng = _learner_setup(precision, image_shape, n_scalars, n_actions, rows, seed)
+    for _ in range(2):  # warm-up: first-call allocations and oneDNN kernel set-up
+        agent.learn(memory, rng, 1000)
+    from agents.networks import count_parameters
+
+    conn.send((agent.precision, count_parameters(agent.q), agent.config.batch_size))
+    while (steps := conn.recv()) is not None:
+        c, w = time.process_time(), time.perf_counter()
+        for _ in range(steps):
+            agent.learn(memory, rng, 1000)
+        conn.send((time.process_time() - c, time.perf_counter() - w))
+
+
 def bench_learner(steps: int = 10, rounds: int = 5, image_shape: tuple[int, int] = (144, 256),
                   n_scalars: int = 4, n_actions: int = 5, rows: int = 1000, seed: int = 0
                   ) -> dict[str, Any]:
     """Gradient steps per second of the fp32 reference and the default learner (``precision``
     'auto'), Model-1 network and batch by default, measured in one run: ``rounds`` rounds of
     ``steps`` ``learn`` calls (sample, forward, backward, Adam, target update, priorities),
-    the two paths alternating; per path the median round. The rate is per second of this
-    process's CPU time (the machines are shared; the learner runs one torch thread, as
-    training does); ``wall_gradient_steps_per_s`` is the same from the wall clock."""
-    import torch
+    the two paths alternating; per path the median round. Each path runs in its own fresh
+    process (as ``counterdrone train`` does), so process-wide state one path sets (the default
+    path's allocator settings, oneDNN caches) does not reach the other; they never run at the
+    same time. The rate is per second of the worker's CPU time (the machines are shared; the
+    learner runs ``TrainConfig.torch_threads`` torch threads, as training does);
+    ``wall_gradient_steps_per_s`` is the same from the wall clock."""
+    import multiprocessing
 
-    from agents.networks import count_parameters
     from agents.train import TrainConfig
 
-    threads = torch.get_num_threads()
-    torch.set_num_threads(max(1, TrainConfig().torch_threads))
+    threads = max(1, TrainConfig().torch_threads)
+    ctx = multiprocessing.get_context("spawn")
+    workers: dict[str, tuple[Any, Any]] = {}
+    cpu: dict[str, list[float]] = {"reference": [], "default": []}
+    wall: dict[str, list[float]] = {"reference": [], "default": []}
+    info: dict[str, tuple[str, int, int]] = {}
     try:
-        paths = {name: _learner_setup(precision, image_shape, n_scalars, n_actions, rows, seed)
-                 for name, precision in (("reference", "fp32"), ("default", "auto"))}
-        cpu: dict[str, list[float]] = {name: [] for name in paths}
-        wall: dict[str, list[float]] = {name: [] for name in paths}
-        for agent, memory, rng in paths.values():
-            for _ in range(2):  # warm-up: first-call allocations and oneDNN kernel set-up
-                agent.learn(memory, rng, 1000)
+        for name, precision in (("reference", "fp32"), ("default", "auto")):
+            parent, child = ctx.Pipe()
+            proc = ctx.Process(target=_learner_worker, daemon=True, args=(
+                child, precision, image_shape, n_scalars, n_actions, rows, seed, threads))
+            proc.start()
+            workers[name] = (proc, parent)
+        for name, (_, conn) in workers.items():
+            info[name] = conn.recv()
         for _ in range(rounds):
-            for name, (agent, memory, rng) in paths.items():
-                c, w = time.process_time(), time.perf_counter()
-                for _ in range(steps):
-                    agent.learn(memory, rng, 1000)
-                cpu[name].append(time.process_time() - c)
-                wall[name].append(time.perf_counter() - w)
+            for name, (_, conn) in workers.items():
+                conn.send(steps)
+                c, w = conn.recv()
+                cpu[name].append(c)
+                wall[name].append(w)
     finally:
-        torch.set_num_threads(threads)
+        for proc, conn in workers.values():
+            with contextlib.suppress(OSError, BrokenPipeError):
+                conn.send(None)
+            proc.join(timeout=30)
+            if proc.is_alive():
+                proc.terminate()
     out: dict[str, Any] = {
         "network": {"image_shape": list(image_shape), "n_scalars": n_scalars,
-                    "n_actions": n_actions,
-                    "parameters": count_parameters(paths["reference"][0].q),
-                    "batch_size": paths["reference"][0].config.batch_size},
-        "steps_per_round": steps, "rounds": rounds, "torch_threads": TrainConfig().torch_threads,
+                    "n_actions": n_actions, "parameters": info["reference"][1],
+                    "batch_size": info["reference"][2]},
+        "steps_per_round": steps, "rounds": rounds, "torch_threads": threads,
+        "clock": "process CPU time",
     }
-    for name, (agent, _, _) in paths.items():
+    for name in workers:
         out[name] = {
-            "precision": agent.precision,
+            "precision": info[name][0],
             "gradient_steps_per_s": steps / float(np.median(cpu[name])),
             "wall_gradient_steps_per_s": steps / float(np.median(wall[name])),
         }
