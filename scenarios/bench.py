@@ -230,3 +230,114 @@ def _interleaved_ratio(row_a: tuple[str, ...], row_b: tuple[str, ...], steps: in
         for env in envs:
             env.close()
     return cpu[0] / cpu[1]
+
+
+# ------------------------------------------------------------------------------ the learner
+def _learner_setup(precision: str, image_shape: tuple[int, int], n_scalars: int,
+                   n_actions: int, rows: int, seed: int) -> tuple[Any, Any, np.random.Generator]:
+    """A Model-1 agent (the thesis config: DDQN, dueling 'avg', batch 32, Adam, tau) of
+    ``precision`` and a prioritized memory of ``rows`` random transitions."""
+    from agents.dqn import DQNAgent, DQNConfig
+    from agents.networks import NetworkConfig
+    from agents.replay import ReplayConfig, make_replay
+
+    space = gym.spaces.Dict({
+        "image": gym.spaces.Box(0, 255, image_shape, np.uint8),
+        "scalars": gym.spaces.Box(-1000.0, 1000.0, (n_scalars,), np.float32),
+    })
+    agent = DQNAgent(space, gym.spaces.Discrete(n_actions), NetworkConfig(dueling=True),
+                     DQNConfig(double=True, precision=precision), seed=seed)  # type: ignore[arg-type]
+    memory = make_replay(ReplayConfig(prioritized=True), image_shape, n_scalars)
+    rng = np.random.default_rng(seed)
+    for i in range(rows):
+        image = rng.integers(0, 256, image_shape, dtype=np.uint8)
+        nxt = rng.integers(0, 256, image_shape, dtype=np.uint8)
+        memory.add(image, rng.normal(size=n_scalars).astype(np.float32),
+                   int(rng.integers(n_actions)), float(rng.normal()), nxt,
+                   rng.normal(size=n_scalars).astype(np.float32), bool(rng.random() < 0.05),
+                   False, i // 60)
+    return agent, memory, rng
+
+
+def _learner_worker(conn: Any, precision: str, image_shape: tuple[int, int], n_scalars: int,
+                    n_actions: int, rows: int, seed: int, threads: int) -> None:
+    """One path of ``bench_learner`` in its own process: on each message ``steps``, that many
+    ``learn`` calls; answers (CPU seconds, wall seconds). Sends its precision first."""
+    import torch
+
+    torch.set_num_threads(threads)
+    agent, memory, rng = _learner_setup(precision, image_shape, n_scalars, n_actions, rows, seed)
+    for _ in range(2):  # warm-up: first-call allocations and oneDNN kernel set-up
+        agent.learn(memory, rng, 1000)
+    from agents.networks import count_parameters
+
+    conn.send((agent.precision, count_parameters(agent.q), agent.config.batch_size))
+    while (steps := conn.recv()) is not None:
+        c, w = time.process_time(), time.perf_counter()
+        for _ in range(steps):
+            agent.learn(memory, rng, 1000)
+        conn.send((time.process_time() - c, time.perf_counter() - w))
+
+
+def bench_learner(steps: int = 10, rounds: int = 5, image_shape: tuple[int, int] = (144, 256),
+                  n_scalars: int = 4, n_actions: int = 5, rows: int = 1000, seed: int = 0
+                  ) -> dict[str, Any]:
+    """Gradient steps per second of the fp32 reference and the default learner (``precision``
+    'auto'), Model-1 network and batch by default, measured in one run: ``rounds`` rounds of
+    ``steps`` ``learn`` calls (sample, forward, backward, Adam, target update, priorities),
+    the two paths alternating; per path the median round. Each path runs in its own fresh
+    process (as ``counterdrone train`` does), so process-wide state one path sets (the default
+    path's allocator settings, oneDNN caches) does not reach the other; they never run at the
+    same time. The rate is per second of the worker's CPU time (the machines are shared; the
+    learner runs ``TrainConfig.torch_threads`` torch threads, as training does);
+    ``wall_gradient_steps_per_s`` is the same from the wall clock."""
+    import multiprocessing
+
+    from agents.train import TrainConfig
+
+    threads = max(1, TrainConfig().torch_threads)
+    ctx = multiprocessing.get_context("spawn")
+    workers: dict[str, tuple[Any, Any]] = {}
+    cpu: dict[str, list[float]] = {"reference": [], "default": []}
+    wall: dict[str, list[float]] = {"reference": [], "default": []}
+    info: dict[str, tuple[str, int, int]] = {}
+    try:
+        for name, precision in (("reference", "fp32"), ("default", "auto")):
+            parent, child = ctx.Pipe()
+            proc = ctx.Process(target=_learner_worker, daemon=True, args=(
+                child, precision, image_shape, n_scalars, n_actions, rows, seed, threads))
+            proc.start()
+            workers[name] = (proc, parent)
+        for name, (_, conn) in workers.items():
+            info[name] = conn.recv()
+        for _ in range(rounds):
+            for name, (_, conn) in workers.items():
+                conn.send(steps)
+                c, w = conn.recv()
+                cpu[name].append(c)
+                wall[name].append(w)
+    finally:
+        for proc, conn in workers.values():
+            with contextlib.suppress(OSError, BrokenPipeError):
+                conn.send(None)
+            proc.join(timeout=30)
+            if proc.is_alive():
+                proc.terminate()
+    out: dict[str, Any] = {
+        "network": {"image_shape": list(image_shape), "n_scalars": n_scalars,
+                    "n_actions": n_actions, "parameters": info["reference"][1],
+                    "batch_size": info["reference"][2]},
+        "steps_per_round": steps, "rounds": rounds, "torch_threads": threads,
+        "clock": "process CPU time",
+    }
+    for name in workers:
+        out[name] = {
+            "precision": info[name][0],
+            "gradient_steps_per_s": steps / float(np.median(cpu[name])),
+            "wall_gradient_steps_per_s": steps / float(np.median(wall[name])),
+        }
+    out["default"]["requested"] = "auto"
+    out["ratio"] = out["default"]["gradient_steps_per_s"] / out["reference"]["gradient_steps_per_s"]
+    out["wall_ratio"] = (out["default"]["wall_gradient_steps_per_s"]
+                         / out["reference"]["wall_gradient_steps_per_s"])
+    return {"learner": out}
