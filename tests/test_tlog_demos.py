@@ -28,7 +28,7 @@ def _record_stick_session(path, seed=3):
         t = sim.time_s
         if i % 10 == 0:  # 25 Hz
             if t > 2.5:
-                sticks = (0, 0, 700, 0) if t < 4.5 else (600, 0, 500, 0)
+                sticks = (0, 0, 700, 0) if t < 3.9 else (600, 0, 500, 0)
             gcs.manual(*sticks)
         if i == 50:
             gcs.set_mode_px4(MAIN_POSCTL)
