@@ -148,7 +148,7 @@ class ScriptedClient:
         self._log: EstimateLog | None = None
         self.heartbeat: Any = None
         """The last HEARTBEAT received."""
-        self.gps_eph_sent: list[int] = []
+        self.gps_h_acc_mm_sent: list[int] = []
         """h_acc (the receiver's horizontal accuracy) of every GPS_RAW_INT received, mm."""
 
     def _receive(self) -> list[Any]:
@@ -163,7 +163,7 @@ class ScriptedClient:
                     log.pos_err_m.append(math.sqrt((m.x - pn) ** 2 + (m.y - pe) ** 2
                                                    + (m.z - pd) ** 2))
             elif kind == "GPS_RAW_INT":
-                self.gps_eph_sent.append(m.h_acc)
+                self.gps_h_acc_mm_sent.append(m.h_acc)
                 if log is not None:
                     log.eph_m.append(m.h_acc / 1000.0)
             elif kind == "ESTIMATOR_STATUS":

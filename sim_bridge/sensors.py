@@ -295,8 +295,9 @@ class SensorSuite:
         return all(kind == "ok" for kind in self.faults.values())
 
     def compiled_noise(self) -> None:
-        """Draw the next noise block now if the current one cannot serve a tick (the compiled
-        tick reads ``_noise_arr`` and declines at its end, as ``_draw`` would draw)."""
+        """Draw the next noise block if the current one cannot serve another tick: the one
+        place blocks are drawn, for ``_draw`` and before compiled ticks (which read
+        ``_noise_arr`` and decline at its end)."""
         if self._k + _NOISE_PER_TICK > len(self._noise):
             self._noise_arr = self._rng.standard_normal(_NOISE_PER_TICK * _BLOCK_TICKS)
             self._noise = self._noise_arr.tolist()
@@ -346,11 +347,8 @@ class SensorSuite:
 
     # -- sampling ---------------------------------------------------------------------------
     def _draw(self) -> list[float]:
+        self.compiled_noise()
         k = self._k
-        if k + _NOISE_PER_TICK > len(self._noise):
-            self._noise_arr = self._rng.standard_normal(_NOISE_PER_TICK * _BLOCK_TICKS)
-            self._noise = self._noise_arr.tolist()
-            k = 0
         self._k = k + _NOISE_PER_TICK
         return self._noise[k:k + _NOISE_PER_TICK]
 

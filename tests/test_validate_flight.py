@@ -79,7 +79,7 @@ def test_hover_figures_on_ideal_sensors(flown):
     # 1 cm on truth.
     est = val.hover_estimates
     assert out["reported_eph_m"] == 0.01
-    assert set(val.client.gps_eph_sent) == {10}
+    assert set(val.client.gps_h_acc_mm_sent) == {10}
     # Samples at the onboard-profile rates: LOCAL_POSITION_NED 30 Hz, GPS_RAW_INT 5 Hz.
     assert abs(len(est.pos_err_m) - 30 * HOVER_S) <= 2
     assert abs(len(est.eph_m) - 5 * HOVER_S) <= 1
