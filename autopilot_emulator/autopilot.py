@@ -138,8 +138,9 @@ class Autopilot:
     def attach_sensors(self, sensors: Any) -> None:
         """Fly on ``sensors`` (a ``sim_bridge.sensors.SensorSuite`` sampled at the position-loop
         rate) through the navigation estimator instead of on the vehicle's true state: the
-        commander, the position loop and the telemetry then read the estimate. The compiled
-        OFFBOARD tick reads truth, so such a vehicle's position-loop ticks run in Python."""
+        commander, the position loop and the telemetry then read the estimate. On the compiled
+        backend its OFFBOARD ticks without a GPS sample, a fusion or a sensor fault run in C
+        (``_nav_begin``); the others run in Python."""
         if abs(sensors.tick_s - self.position_dt) > 1e-12:
             raise ValueError(f"sensors sampled every {sensors.tick_s} s, the position loop runs "
                              f"every {self.position_dt} s")
