@@ -9,9 +9,9 @@ package). Two ways to load it:
   the motors: see below) and the IMU/baro/GPS sensor systems (noise models of sensors nobody
   reads; the autopilot's own sensors are sim_bridge.sensors). In their place one system
   declares the four ``fcs/cmdEsc*_nd`` inputs of the Effectors. Those three systems were half
-  of the F450's cost per frame (16 -> 8 us on the dev machine); the flight is bit-identical (a test flies both).
-  The derived folder is generated from the installed package once per machine (see
-  ``lean_model_root``).
+  of the F450's cost per frame (16 -> 8 us on the dev machine); the flight is bit-identical (a
+  test flies both). The derived folder is generated from the installed package once per
+  machine (see ``lean_model_root``).
 - ``model="packaged"``: the package's folder as shipped. Its FlightControl.xml is kept out of
   the loop: the Effectors system (``fcs/cmdEsc*_nd`` -> ``fcs/throttle-pos-norm[i]``) runs
   before the FlightControl channels within each frame, so a command written to
