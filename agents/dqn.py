@@ -32,6 +32,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from agents.mixed_precision import Bf16Learner, features16
 from agents.networks import JNN, NetworkConfig, build_jnn, count_parameters
 from agents.replay import Batch, ReplayBuffer
 
@@ -162,7 +163,8 @@ class DQNConfig:
     frozen_layers: tuple[str, ...] = ()
     """JNN layers kept fixed (transfer learning; the thesis froze 'head')."""
     precision: Precision = "auto"
-    """Learner arithmetic: 'fp32' (the reference), 'bf16' (autocast, fp32 weights and Adam) or
+    """Learner arithmetic: 'fp32' (the reference), 'bf16' (bf16 forward and backward on fp32
+    master weights, Adam and target; agents/mixed_precision.py) or
     'auto' (bf16 where the CPU has AVX512-BF16/AMX and the JNN has >= 1 M parameters, else
     fp32). Acting is fp32 on every path; checkpoints are the same on both."""
 
@@ -255,13 +257,14 @@ class DQNAgent:
         self.target: JNN = copy.deepcopy(self.q)
         self.target.requires_grad_(False)
         self.n_actions = self.q.n_actions
-        self._online_params: list[torch.Tensor] = list(self.q.parameters())
-        self._target_params: list[torch.Tensor] = list(self.target.parameters())
         self.last_q_dtype: torch.dtype | None = None
         """dtype of Q(s, .) inside the last training step (bf16 on the bf16 path)."""
         self.gradient_steps = 0
         self.frozen: tuple[str, ...] = ()
         self.optimizer = self.make_optimizer()
+        self._bf16 = (Bf16Learner(self.q, self.target, self.optimizer)
+                      if self.precision == "bf16" else None)
+        """The bf16 path's buffers and shadow networks (None on the fp32 path)."""
         if self.config.frozen_layers:
             self.freeze(self.config.frozen_layers)
 
@@ -280,6 +283,8 @@ class DQNAgent:
             self.q.layer(name).requires_grad_(False)
         self.frozen = tuple(dict.fromkeys((*self.frozen, *layers)))
         self.optimizer = self.make_optimizer()
+        if self._bf16 is not None:
+            self._bf16.repack(self.optimizer)
 
     # ------------------------------------------------------------------ acting
     @torch.no_grad()
@@ -317,39 +322,35 @@ class DQNAgent:
     def _forward_bf16(
         self, batch: Batch, images: list[np.ndarray], scalars: list[np.ndarray]
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Q(s, .) (with grad), online and target Q of the next states, in bf16 autocast.
+        """Q(s, .) (with grad), online and target Q of the next states, on the bf16 shadow
+        networks (agents/mixed_precision.py).
 
-        The same quantities as the fp32 path, computed in fewer passes: the online net's
-        dense layers take the current and next-state rows in one GEMM (the dense1 weight,
-        ~34 MB in fp32, is cast and read once per step instead of twice), the next-state rows
-        detached; the target's dense pass is padded to ``MIN_BF16_GEMM_ROWS``. Returned fp32.
+        The same quantities as the fp32 path, in fewer passes: the online net's dense1 takes
+        the current and next-state rows in one GEMM, the gradient from the current rows only;
+        the GEMMs are padded to ``MIN_BF16_GEMM_ROWS``. Returned fp32.
         """
+        mp = self._bf16
+        assert mp is not None
         image = torch.as_tensor(np.concatenate(images) if len(images) > 1 else images[0])
         scal = torch.as_tensor(np.concatenate(scalars) if len(scalars) > 1 else scalars[0])
         cur_image, cur_scal = obs_to_tensors({"image": batch.image, "scalars": batch.scalars}, True)
         b, n = cur_image.shape[0], image.shape[0]
-        with torch.autocast("cpu", dtype=torch.bfloat16):
-            # The grad pass first: autocast caches the bf16 casts of the online weights within
-            # this block, and a cast cached under no_grad would carry no gradient.
-            feats = self.q.features_patches(cur_image)
-            with torch.no_grad():
-                feats_t = self.target.features_patches(image)
-                pad = max(0, MIN_BF16_GEMM_ROWS - n)
-                if pad:
-                    feats_t = torch.cat((feats_t, feats_t.new_zeros(pad, feats_t.shape[1])))
-                    scal_t = torch.cat((scal, scal.new_zeros(pad, scal.shape[1])))
-                else:
-                    scal_t = scal
-                q_target = self.target.q_from_features(feats_t, scal_t)[:n]
-                feats_next = self.q.features_patches(image) if self.config.double else None
-            if feats_next is None:
-                q_cur = self.q.q_from_features(feats, cur_scal)
-                q_online = q_target
+        online, target = mp.q16, mp.target16_net
+        x_cur = JNN.dense_input(features16(online, cur_image), cur_scal)
+        with torch.no_grad():
+            x_t = JNN.dense_input(features16(target, image), scal)
+            if n < MIN_BF16_GEMM_ROWS:
+                x_t = torch.cat((x_t, x_t.new_zeros(MIN_BF16_GEMM_ROWS - n, x_t.shape[1])))
+            q_target = target.q_from_dense1(target.dense1(x_t))[:n]
+            if self.config.double:
+                rest = JNN.dense_input(features16(online, image), scal)
+            elif b < MIN_BF16_GEMM_ROWS:
+                rest = x_cur.new_zeros(MIN_BF16_GEMM_ROWS - b, x_cur.shape[1])
             else:
-                both = self.q.q_from_features(
-                    torch.cat((feats, feats_next)), torch.cat((cur_scal, scal))
-                )
-                q_cur, q_online = both[:b], both[b:].detach()
+                rest = None
+        rows = online.q_from_dense1(mp.dense1(x_cur, rest))
+        q_cur = rows[:b]
+        q_online = rows[b: b + n].detach() if self.config.double else q_target
         self.last_q_dtype = q_cur.dtype
         return q_cur.float(), q_online.float(), q_target.float()
 
@@ -401,10 +402,13 @@ class DQNAgent:
             demo = torch.as_tensor(batch.is_demo, dtype=torch.float32)
             margin_rows = large_margin_loss(q_all, actions, cfg.large_margin) * demo
             margin = (weights * margin_rows).mean()
-            l2 = sum(
-                (p.pow(2).sum() for p in self.q.parameters() if p.requires_grad),
-                torch.zeros(()),
-            )
+            if self._bf16 is not None:  # its gradient 2 lambda theta enters in the update
+                l2 = self._bf16.l2_sum()
+            else:
+                l2 = sum(
+                    (p.pow(2).sum() for p in self.q.parameters() if p.requires_grad),
+                    torch.zeros(()),
+                )
             loss = td_loss + cfg.lambda_n * n_loss + cfg.lambda_e * margin + cfg.lambda_l2 * l2
         stats = TrainStats(
             loss=float(loss.detach()),
@@ -419,6 +423,8 @@ class DQNAgent:
 
     def train_step(self, batch: Batch) -> TrainStats:
         """One Adam step on ``batch``, then the target-network update."""
+        if self._bf16 is not None:
+            return self._train_step_bf16(batch)
         loss, stats = self.compute_loss(batch)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
@@ -431,13 +437,42 @@ class DQNAgent:
         self.update_target()
         return stats
 
+    def _train_step_bf16(self, batch: Batch) -> TrainStats:
+        """``train_step`` on the bf16 path: the backward pass on the shadow network, then one
+        fused Adam and target update (agents/mixed_precision.py)."""
+        mp = self._bf16
+        assert mp is not None
+        cfg = self.config
+        mp.zero_grad()
+        loss, stats = self.compute_loss(batch)
+        loss.backward()
+        mp.collect_grads()
+        tu = cfg.target_update
+        if tu < 1.0:
+            tau = tu
+        else:
+            tau = 1.0 if (self.gradient_steps + 1) % int(tu) == 0 else 0.0
+        mp.apply(tau, 2.0 * cfg.lambda_l2 if cfg.dqfd else 0.0, cfg.grad_clip_norm)
+        self.gradient_steps += 1
+        return stats
+
+    def parameter_gradients(self) -> dict[str, torch.Tensor]:
+        """The gradient of the loss last backpropagated, per ``q`` parameter, fp32 (on the
+        bf16 path the collected bf16 gradient plus DQfD's L2 term, as the update uses it)."""
+        if self._bf16 is None:
+            return {name: p.grad for name, p in self.q.named_parameters() if p.grad is not None}
+        self._bf16.collect_grads()
+        l2 = 2.0 * self.config.lambda_l2 if self.config.dqfd else 0.0
+        return {s.name: self._bf16.gradient(s.name).float() + l2 * p
+                for s, p in zip(self._bf16.slots, self.q.parameters(), strict=True)
+                if p.requires_grad}
+
     def update_target(self) -> None:
         """Soft update each step (target_update < 1) or hard copy every int(target_update)."""
+        if self._bf16 is not None:
+            raise RuntimeError("the bf16 learner updates its target inside train_step")
         tu = self.config.target_update
-        if tu < 1.0 and self.precision == "bf16":
-            with torch.no_grad():  # the same lerp as soft_update, one call over all tensors
-                torch._foreach_lerp_(self._target_params, self._online_params, tu)
-        elif tu < 1.0:
+        if tu < 1.0:
             soft_update(self.target, self.q, tu)
         elif self.gradient_steps % int(tu) == 0:
             hard_update(self.target, self.q)
@@ -473,6 +508,8 @@ class DQNAgent:
             self.freeze(frozen)
         if state.get("optimizer") is not None:
             self.optimizer.load_state_dict(state["optimizer"])
+        if self._bf16 is not None:
+            self._bf16.repack(self.optimizer)
         self.gradient_steps = int(state["gradient_steps"])
 
 

@@ -17,6 +17,7 @@ channels, 64x3x12 = 2,304 features, 743,779 parameters for the same shapes).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Literal
 
@@ -121,19 +122,30 @@ class JNN(nn.Module):
         return x.flatten(1)
 
     def features_patches(self, image: torch.Tensor) -> torch.Tensor:
-        """``features`` computed for bf16 autocast: the same function, conv1 (kernel = stride
-        = 4, 'valid') as one GEMM over the image's non-overlapping 4x4 patches (cut from the
-        uint8 image, the scale folded into the weight), its output channels-last into conv2.
+        """``features`` computed for bf16 (autocast, or a network whose weights are bf16): the
+        same function, conv1 (kernel = stride = 4, 'valid') as one GEMM over the image's
+        non-overlapping 4x4 patches (cut from the uint8 image, the scale folded into the
+        weight), its output channels-last into conv2.
 
         On the dev CPU this took a third of the time of oneDNN's 1-channel convolution and the
         layout conversions around it (forward and backward).
         """
+        dtype = self.conv1.weight.dtype  # bf16 on the bf16 learner's shadow network
+        if torch.is_autocast_enabled("cpu"):
+            dtype = torch.get_autocast_dtype("cpu")
+        patches, (b, h1, w1) = self.conv1_patches(image, dtype)
+        y = torch.relu_(F.linear(patches, self.conv1_matrix(), self.conv1.bias))
+        return self.conv2_features(y, b, h1, w1,
+                                   lambda x: torch.relu_(self.conv2(x).contiguous()))
+
+    def conv1_patches(self, image: torch.Tensor, dtype: torch.dtype
+                      ) -> tuple[torch.Tensor, tuple[int, int, int]]:
+        """conv1's input as GEMM rows: the image's 4x4 patches (B * h1 * w1, C * 16) in
+        ``dtype``, row order (B, h1, w1), column order the weight's (C, kh, kw); and (B, h1,
+        w1)."""
         x = image if image.dim() == 4 else image.unsqueeze(1)
         b, c, h, w = x.shape
         h1, w1 = (h - 4) // 4 + 1, (w - 4) // 4 + 1
-        dtype = torch.float32
-        if torch.is_autocast_enabled("cpu"):
-            dtype = torch.get_autocast_dtype("cpu")
         x = x[:, :, : 4 * h1, : 4 * w1]
         if x.dtype == torch.uint8 and w == 4 * w1 and x.stride(-1) == 1 and all(
             st % 4 == 0 for st in (*x.stride()[:-1], x.storage_offset())
@@ -151,18 +163,37 @@ class JNN(nn.Module):
                 .permute(0, 2, 4, 1, 3, 5)  # (B, h1, w1, C, 4, 4): the weight's (C, kh, kw)
                 .reshape(b * h1 * w1, c * 16)
             )
-        weight = self.conv1.weight.reshape(self.conv1.out_channels, c * 16)
-        y = F.linear(patches, weight * self.config.image_scale, self.conv1.bias)
-        y = torch.relu_(y).reshape(b, h1, w1, -1).permute(0, 3, 1, 2)  # NCHW view of NHWC
+        return patches, (b, h1, w1)
+
+    def conv1_matrix(self) -> torch.Tensor:
+        """conv1's weight as the (filters, C * 16) matrix of ``conv1_patches``, the image
+        scale folded in."""
+        return self.conv1.weight.reshape(self.conv1.out_channels, -1) * self.config.image_scale
+
+    def conv2_features(self, conv1_rows: torch.Tensor, b: int, h1: int, w1: int,
+                       conv2: Callable[[torch.Tensor], torch.Tensor]) -> torch.Tensor:
+        """The flattened features from conv1's activated GEMM rows (B * h1 * w1, filters):
+        read as an NCHW view of the NHWC rows (the thesis_keras permute where configured),
+        through ``conv2`` (conv2 and its ReLU, returning a contiguous NCHW tensor), flattened
+        in (C, H, W) order."""
+        y = conv1_rows.reshape(b, h1, w1, -1).permute(0, 3, 1, 2)  # NCHW view of NHWC
         if self.config.conv_layout == "thesis_keras":
             y = y.permute(0, 3, 1, 2)
-        return torch.relu_(self.conv2(y).contiguous()).flatten(1)
+        return conv2(y).flatten(1)
 
     def q_from_features(self, features: torch.Tensor, scalars: torch.Tensor) -> torch.Tensor:
         """Q-values (B, n_actions) from ``features`` rows and their scalars: the dense layers
         and the head. Under autocast the concatenation takes the features' dtype."""
-        x = torch.cat((features, scalars.to(features.dtype)), dim=1)
-        x = torch.relu(self.dense1(x))
+        return self.q_from_dense1(self.dense1(self.dense_input(features, scalars)))
+
+    @staticmethod
+    def dense_input(features: torch.Tensor, scalars: torch.Tensor) -> torch.Tensor:
+        """dense1's input rows: the features and the scalars side by side (features' dtype)."""
+        return torch.cat((features, scalars.to(features.dtype)), dim=1)
+
+    def q_from_dense1(self, dense1_out: torch.Tensor) -> torch.Tensor:
+        """Q-values from dense1's output (before its ReLU): dense2, dense3 and the head."""
+        x = torch.relu(dense1_out)
         x = torch.relu(self.dense2(x))
         x = torch.relu(self.dense3(x))
         out = self.head(x)

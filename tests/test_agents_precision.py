@@ -128,11 +128,12 @@ def test_bf16_loss_close_to_fp32_on_the_same_batch(config: DQNConfig) -> None:
     # every trainable weight gets a gradient, pointing where the fp32 one does
     loss_ref.backward()
     loss_fast.backward()
-    for (name, p_ref), p_fast in zip(ref.q.named_parameters(), fast.q.parameters(), strict=True):
-        assert p_fast.grad is not None, name
-        assert p_ref.grad is not None
-        cos = torch.nn.functional.cosine_similarity(
-            p_ref.grad.flatten(), p_fast.grad.flatten(), dim=0)
+    grads_ref, grads_fast = ref.parameter_gradients(), fast.parameter_gradients()
+    assert set(grads_ref) == set(grads_fast) == {name for name, _ in ref.q.named_parameters()}
+    for name, g_ref in grads_ref.items():
+        g_fast = grads_fast[name]
+        assert g_fast.shape == g_ref.shape and g_fast.dtype == torch.float32
+        cos = torch.nn.functional.cosine_similarity(g_ref.flatten(), g_fast.flatten(), dim=0)
         assert cos.item() > 0.99, name
 
 
@@ -248,3 +249,140 @@ def test_run_from_before_the_precision_option_resumes_in_fp32(tmp_path: Any) -> 
     resumed = train(GridChaseEnv, dataclasses.replace(cfg, dqn=DQNConfig(batch_size=8)), out)
     assert resumed.steps == 120
     assert resumed.agent.config.precision == "fp32"
+
+
+# ------------------------------------------------------- the bf16 learner's buffers and update
+def _bf16_learner(seed: int = 0, frozen: tuple[str, ...] = ()) -> tuple[Any, JNN, JNN]:
+    """A Bf16Learner over a small JNN (built directly: runs on any CPU, bf16 emulated where
+    the CPU lacks it) and fp32 copies of its initial online and target networks."""
+    from agents.mixed_precision import Bf16Learner
+
+    torch.manual_seed(seed)
+    q = JNN((36, 64), 2, 4)
+    target = JNN((36, 64), 2, 4)  # other weights than q: the soft update is visible
+    for name in frozen:
+        q.layer(name).requires_grad_(False)
+    opt = torch.optim.Adam([p for p in q.parameters() if p.requires_grad], lr=1e-3)
+    ref_q, ref_t = JNN((36, 64), 2, 4), JNN((36, 64), 2, 4)
+    ref_q.load_state_dict(q.state_dict())
+    ref_t.load_state_dict(target.state_dict())
+    return Bf16Learner(q, target, opt), ref_q, ref_t
+
+
+@pytest.mark.parametrize("clip,l2", [(None, 0.0), (0.05, 0.0), (None, 2e-3)],
+                         ids=["plain", "clipped", "l2"])
+def test_fused_update_is_torch_adam_then_the_soft_target_update(clip: float | None,
+                                                                l2: float) -> None:
+    """Three steps of the fused kernel against torch's Adam (fp32, the same bf16 gradient
+    given as fp32, clip_grad_norm_ for the clipping, + l2 * w for DQfD's L2) and
+    target.lerp_(online, tau)."""
+    mp, ref_q, ref_t = _bf16_learner()
+    ref_opt = torch.optim.Adam(ref_q.parameters(), lr=1e-3)
+    gen = torch.Generator().manual_seed(1)
+    for _ in range(3):
+        mp.grad16.copy_(torch.randn(mp.numel, generator=gen) * 0.01)
+        for s, p in zip(mp.slots, ref_q.parameters(), strict=True):
+            p.grad = s.view(mp.grad16).float() + l2 * p.detach()
+        if clip is not None:
+            torch.nn.utils.clip_grad_norm_(ref_q.parameters(), clip)
+        ref_opt.step()
+        with torch.no_grad():
+            for t, p in zip(ref_t.parameters(), ref_q.parameters(), strict=True):
+                t.lerp_(p, 0.01)
+        mp.apply(0.01, l2, clip)
+    for (name, p), r in zip(mp.q.named_parameters(), ref_q.parameters(), strict=True):
+        torch.testing.assert_close(p.detach(), r.detach(), rtol=1e-5, atol=1e-7, msg=name)
+        assert not torch.equal(p.detach(), _bf16_learner()[1].get_parameter(name)), name
+    for t, r in zip(mp.target.parameters(), ref_t.parameters(), strict=True):
+        torch.testing.assert_close(t.detach(), r.detach(), rtol=1e-5, atol=1e-7)
+    # Adam's state where torch keeps it, and the bf16 copies are the rounded fp32 weights
+    for p, r in zip(mp.q.parameters(), ref_q.parameters(), strict=True):
+        state, ref_state = mp.optimizer.state[p], ref_opt.state[r]
+        assert float(state["step"]) == float(ref_state["step"]) == 3.0
+        torch.testing.assert_close(state["exp_avg_sq"], ref_state["exp_avg_sq"],
+                                   rtol=1e-4, atol=1e-12)
+    assert torch.equal(mp.weights16, mp.weights.to(torch.bfloat16))
+    assert torch.equal(mp.target16, mp.target_weights.to(torch.bfloat16))
+    for p16, p in zip(mp.q16.parameters(), mp.q.parameters(), strict=True):
+        assert torch.equal(p16, p.detach().to(torch.bfloat16))
+
+
+def test_fused_update_leaves_frozen_layers_and_eager_matches_compiled() -> None:
+    from agents import mixed_precision
+
+    mp, ref_q, _ = _bf16_learner(frozen=("conv1", "head"))
+    eager, _, _ = _bf16_learner(frozen=("conv1", "head"))
+    assert {s.name for s in mp.trainable} == {
+        name for name, p in ref_q.named_parameters() if not name.startswith(("conv1", "head"))}
+    gen = torch.Generator().manual_seed(2)
+    grad = torch.randn(mp.numel, generator=gen).to(torch.bfloat16)
+    mp.grad16.copy_(grad)
+    eager.grad16.copy_(grad)
+    mp.apply(0.01)
+    compiled = mixed_precision._kernel.pop("fn")
+    try:
+        mixed_precision._kernel["fn"] = mixed_precision.adam_target_update
+        eager.apply(0.01)
+    finally:
+        mixed_precision._kernel["fn"] = compiled
+    for (name, p), r in zip(mp.q.named_parameters(), ref_q.parameters(), strict=True):
+        if name.startswith(("conv1", "head")):
+            assert torch.equal(p.detach(), r.detach()), name  # frozen: not moved
+        else:
+            assert not torch.equal(p.detach(), r.detach()), name
+    torch.testing.assert_close(mp.weights, eager.weights, rtol=1e-6, atol=1e-9)
+    torch.testing.assert_close(mp.target_weights, eager.target_weights, rtol=1e-6, atol=1e-9)
+
+
+def test_fused_features_equal_the_patch_features_to_the_bit() -> None:
+    from agents.mixed_precision import features16
+
+    torch.manual_seed(0)
+    net = JNN((1, 144, 256), 3, 4).to(torch.bfloat16)
+    image = torch.randint(0, 256, (5, 1, 144, 256), dtype=torch.uint8)
+    a, b = net.features_patches(image), features16(net, image)
+    assert torch.equal(a, b)
+    weights = [net.conv1.weight, net.conv1.bias, net.conv2.weight, net.conv2.bias]
+    ga = torch.autograd.grad(a.float().square().sum(), weights)
+    gb = torch.autograd.grad(b.float().square().sum(), weights)
+    for x, y in zip(ga, gb, strict=True):
+        assert torch.equal(x, y)
+
+
+def test_bf16_agent_resumes_from_its_checkpoint_to_the_bit() -> None:
+    """A bf16 agent's state loaded into a fresh bf16 agent: the next steps are identical
+    (weights, Adam moments and target all restored into the flat buffers)."""
+    space, actions = _space((36, 64)), gym.spaces.Discrete(4)
+    config = DQNConfig(precision="bf16")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(dqn_module, "bf16_supported", lambda: True)  # emulated where absent
+        a = DQNAgent(space, actions, config=config)
+        for seed in range(3):
+            a.train_step(_batch((36, 64), seed=seed))
+        b = DQNAgent(space, actions, config=config, seed=7)
+        b.load_state_dict(a.state_dict())
+        for seed in range(3, 5):
+            a.train_step(_batch((36, 64), seed=seed))
+            b.train_step(_batch((36, 64), seed=seed))
+    assert b.gradient_steps == a.gradient_steps == 5
+    for x, y in zip(a.q.parameters(), b.q.parameters(), strict=True):
+        assert torch.equal(x, y)
+    for x, y in zip(a.target.parameters(), b.target.parameters(), strict=True):
+        assert torch.equal(x, y)
+
+
+def test_bf16_hard_target_update_copies_every_period() -> None:
+    space, actions = _space((36, 64)), gym.spaces.Discrete(4)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(dqn_module, "bf16_supported", lambda: True)
+        agent = DQNAgent(space, actions, config=DQNConfig(precision="bf16", target_update=3))
+        start = [t.detach().clone() for t in agent.target.parameters()]
+        for seed in range(2):
+            agent.train_step(_batch((36, 64), seed=seed))
+        for t, s in zip(agent.target.parameters(), start, strict=True):
+            assert torch.equal(t, s)  # between copies the target stands still
+        agent.train_step(_batch((36, 64), seed=2))
+    for t, p in zip(agent.target.parameters(), agent.q.parameters(), strict=True):
+        assert torch.equal(t, p)
+    with pytest.raises(RuntimeError, match="inside train_step"):
+        agent.update_target()
