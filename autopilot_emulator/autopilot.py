@@ -40,7 +40,6 @@ from autopilot_emulator.params import Parameters
 from sim_bridge import native
 from sim_bridge.battery import BatteryReading
 from sim_bridge.frames import (
-    FT_TO_M,
     GeoOrigin,
     Quat,
     Vec3,
@@ -222,12 +221,11 @@ class Autopilot:
         af, p = self._fast_io, self.params
         assert self._c is not None
         self._c.configure_offboard(
-            (FT_TO_M, af._lat0, af._lon0, af._k_north, af._k_east, af._crash_speed,
-             af._flip_cos),
+            af.compiled_consts(),
             (p["COM_OF_LOSS_T"], p["MPC_XY_VEL_MAX"], p["MPC_Z_VEL_MAX_UP"],
-             p["MPC_Z_VEL_MAX_DN"], math.radians(p["MC_YAWRATE_MAX"]), math.radians(30.0),
-             p["LNDMC_Z_VEL_MAX"], p["LNDMC_XY_VEL_MAX"], p["MPC_THR_HOVER"], p["MPC_THR_MIN"],
-             self.position_dt))
+             p["MPC_Z_VEL_MAX_DN"], math.radians(p["MC_YAWRATE_MAX"]), p["LNDMC_Z_VEL_MAX"],
+             p["LNDMC_XY_VEL_MAX"], p["MPC_THR_HOVER"], p["MPC_THR_MIN"], self.position_dt),
+            compiled.offboard_rules(), compiled.TYPE_MASK_BITS)
 
     def _gains(self) -> tuple[float, ...]:
         return compiled.gains(self.rate_ctrl, self.att_ctrl, self.mixer)

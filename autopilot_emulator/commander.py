@@ -13,7 +13,6 @@ from dataclasses import dataclass, field
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from autopilot_emulator.control import GRAVITY_M_S2
 from autopilot_emulator.geofence import Geofence
 from autopilot_emulator.messages import (
     ACCEPTED,
@@ -63,7 +62,13 @@ from autopilot_emulator.trajectory import (
     slew_yaw,
 )
 from sim_bridge.battery import BatteryReading
-from sim_bridge.frames import GeoOrigin, euler_from_quat, heading_to_ned, wrap_pi
+from sim_bridge.frames import (
+    GRAVITY_M_S2,
+    GeoOrigin,
+    euler_from_quat,
+    heading_to_ned,
+    wrap_pi,
+)
 
 NAN = float("nan")
 _isnan = math.isnan
@@ -77,7 +82,21 @@ _POSITION_STATES = (NavState.POSCTL, NavState.POSCTL_SLOW, NavState.ORBIT, NavSt
 MAX_POSITION_M = 10_000.0
 """Offboard positions beyond this distance from the origin are refused as nonsense."""
 MAX_ACCEL_M_S2 = 20.0
-"""Offboard acceleration feed-forward is clamped to this magnitude per axis."""
+"""Offboard acceleration feed-forward is clamped to this magnitude per axis, m/s^2 (the
+emulator's bound; the compiled tick gets it from ``offboard_rules``)."""
+YAW_SP_MAX_LEAD_RAD = math.radians(30.0)
+"""A yaw setpoint driven by a rate (OFFBOARD yaw rate alone, the manual yaw stick) is held
+within this of the heading, rad: 30 deg, the emulator's bound, so that the setpoint cannot
+wind up ahead of a vehicle that turns slower than commanded."""
+LAND_LOW_THRUST_FRACTION = 0.3
+"""The land detector's low thrust: MPC_THR_MIN plus this fraction of MPC_THR_HOVER -
+MPC_THR_MIN, dimensionless (PX4 LNDMC_LOW_T_THR default, MulticopterLandDetector)."""
+LAND_DESCEND_VEL_M_S = 0.1
+"""A velocity setpoint down faster than this counts as descending for the land detector, m/s
+(the emulator's rule)."""
+LAND_DESCEND_BELOW_M = 0.3
+"""A position setpoint more than this below the estimate counts as descending for the land
+detector, m (the emulator's rule)."""
 LAND_TRIGGER_S = 1.0
 """Time the land detector's conditions must hold before it reports landed, s. PX4 dropped the
 LNDMC_TRIG_TIME parameter: its three stages (ground contact, maybe landed, landed) take
@@ -1197,10 +1216,10 @@ class Commander:
                                yawspeed=yawspeed)
 
     def _integrate_yaw(self, yawspeed: float, dt: float) -> float:
-        """Yaw setpoint driven by a rate, kept within 30 deg of the actual heading."""
+        """Yaw setpoint driven by a rate, kept within YAW_SP_MAX_LEAD_RAD of the heading."""
         yaw = wrap_pi(self._yaw_sp + yawspeed * dt)
         err = wrap_pi(yaw - self.est.yaw)
-        lim = math.radians(30.0)
+        lim = YAW_SP_MAX_LEAD_RAD
         if abs(err) > lim:
             yaw = wrap_pi(self.est.yaw + math.copysign(lim, err))
         return yaw
@@ -1310,12 +1329,12 @@ class Commander:
             return
         hover = prm["MPC_THR_HOVER"]
         thr_min = prm["MPC_THR_MIN"]
-        low_thrust = thr_min + (hover - thr_min) * 0.3
+        low_thrust = thr_min + (hover - thr_min) * LAND_LOW_THRUST_FRACTION
         if sp.kind == "attitude" or sp.kind == "rates":
             descend = sp.thrust <= low_thrust
         else:
-            descend = (not _isnan(sp.vel[2]) and sp.vel[2] > 0.1) or (
-                not _isnan(sp.pos[2]) and sp.pos[2] > est.pos[2] + 0.3)
+            descend = (not _isnan(sp.vel[2]) and sp.vel[2] > LAND_DESCEND_VEL_M_S) or (
+                not _isnan(sp.pos[2]) and sp.pos[2] > est.pos[2] + LAND_DESCEND_BELOW_M)
         ground_contact = (abs(vz) < prm["LNDMC_Z_VEL_MAX"]
                           and math.sqrt(est.vel[0] * est.vel[0] + est.vel[1] * est.vel[1])
                           < prm["LNDMC_XY_VEL_MAX"]

@@ -17,9 +17,16 @@ from __future__ import annotations
 import os
 from types import ModuleType
 
-from autopilot_emulator.control import AttitudeController, PositionController, RateController
-from autopilot_emulator.mixer import QuadXMixer
+from autopilot_emulator import commander, messages
+from autopilot_emulator.control import (
+    RATE_I_FADE_S_RAD,
+    AttitudeController,
+    PositionController,
+    RateController,
+)
+from autopilot_emulator.mixer import PITCH_FACTORS, ROLL_FACTORS, QuadXMixer
 from sim_bridge import native
+from sim_bridge.frames import GRAVITY_M_S2
 
 SOURCE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "inner_loop.c")
 CFLAGS = native.CFLAGS
@@ -58,17 +65,39 @@ def unavailable_reason() -> str | None:
 
 
 def gains(rc: RateController, ac: AttitudeController, mx: QuadXMixer) -> tuple[float, ...]:
-    """The 25 gains ``Loop.configure`` takes, read off the configured Python controllers: one
-    conversion from the parameters for both backends."""
+    """The 30 numbers ``Loop.configure`` takes, read off the configured Python controllers
+    (one conversion from the parameters for both backends), then the constants of their
+    code: the rate integrator's fade and the mixer's roll and pitch factors of motors 0 and 2
+    (the mix is written for the quad-X symmetry that mixer.py checks at import)."""
     return (*rc.kp, *rc.ki, *rc.kd, *rc.int_lim, rc.alpha, *ac.kp, ac.yaw_w, *ac.rate_lim,
-            mx.f, mx._a, mx._a2, mx._4f, mx._inv2f)
+            mx.f, mx._a, mx._a2, mx._4f, mx._inv2f, RATE_I_FADE_S_RAD,
+            ROLL_FACTORS[0], PITCH_FACTORS[0], ROLL_FACTORS[2], PITCH_FACTORS[2])
 
 
 def position_gains(pc: PositionController) -> tuple[float, ...]:
-    """The 23 gains ``Loop.configure_position`` takes, read off a configured controller."""
+    """The 24 numbers ``Loop.configure_position`` takes, read off a configured controller,
+    then gravity (control.py's, m/s^2)."""
     return (*pc.pos_p, *pc.vel_p, *pc.vel_i, *pc.vel_d, pc.hover, pc.thr_min, pc.thr_max,
             pc.thr_xy_marg, pc.tilt_max, pc.cos_tilt_max, pc.vel_max_xy, pc.vel_max_up,
-            pc.vel_max_dn, pc.veld_alpha, pc.dt)
+            pc.vel_max_dn, pc.veld_alpha, pc.dt, GRAVITY_M_S2)
+
+
+TYPE_MASK_BITS = (messages.IGNORE_PX, messages.IGNORE_PY, messages.IGNORE_PZ,
+                  messages.IGNORE_VX, messages.IGNORE_VY, messages.IGNORE_VZ,
+                  messages.IGNORE_AX, messages.IGNORE_AY, messages.IGNORE_AZ,
+                  messages.IGNORE_YAW, messages.IGNORE_YAW_RATE)
+"""The SET_POSITION_TARGET type_mask bits the compiled OFFBOARD tick reads, in the order of
+``configure_offboard``'s mask tuple (x y z vx vy vz afx afy afz yaw yaw_rate)."""
+
+
+def offboard_rules() -> tuple[float, ...]:
+    """The commander's constants the compiled OFFBOARD tick applies, in
+    ``configure_offboard``'s order: the acceleration clamp (m/s^2), the rate-driven yaw
+    setpoint's lead bound (rad), and the land detector's low-thrust fraction, descent speed
+    (m/s) and descent depth (m). Their one home is commander.py."""
+    return (commander.MAX_ACCEL_M_S2, commander.YAW_SP_MAX_LEAD_RAD,
+            commander.LAND_LOW_THRUST_FRACTION, commander.LAND_DESCEND_VEL_M_S,
+            commander.LAND_DESCEND_BELOW_M)
 
 
 def new_loop(physics_dt: float, att_div: int,  # noqa: ANN201 - C type

@@ -15,6 +15,7 @@ import math
 
 from autopilot_emulator.params import Parameters
 from sim_bridge.frames import (
+    GRAVITY_M_S2,
     Quat,
     Vec3,
     quat_canonical,
@@ -26,7 +27,9 @@ from sim_bridge.frames import (
     quat_rotate_inverse,
 )
 
-GRAVITY_M_S2 = 9.80665
+RATE_I_FADE_S_RAD = 0.14323945
+"""1 / (400 deg/s), s/rad: the rate integrator's gain fades as 1 - (error * this)^2 and stops
+beyond 400 deg/s of error (PX4 RateControl::updateIntegral)."""
 
 
 def _lowpass_alpha(cutoff_hz: float, dt: float) -> float:
@@ -95,20 +98,21 @@ class RateController:
         # Integrate unless saturated in the error's direction; PX4 integrates less for large
         # errors (factor 1 - (err / 400 deg/s)^2).
         ki, lim, dt = self.ki, self.int_lim, self.dt
+        fade = RATE_I_FADE_S_RAD
         if not ((e0 > 0.0 and sat_pos[0]) or (e0 < 0.0 and sat_neg[0])):
-            k = e0 * 0.14323945
+            k = e0 * fade
             f = 1.0 - k * k
             if f > 0.0:
                 v = integ[0] + f * ki[0] * e0 * dt
                 integ[0] = v if -lim[0] < v < lim[0] else (lim[0] if v > 0.0 else -lim[0])
         if not ((e1 > 0.0 and sat_pos[1]) or (e1 < 0.0 and sat_neg[1])):
-            k = e1 * 0.14323945
+            k = e1 * fade
             f = 1.0 - k * k
             if f > 0.0:
                 v = integ[1] + f * ki[1] * e1 * dt
                 integ[1] = v if -lim[1] < v < lim[1] else (lim[1] if v > 0.0 else -lim[1])
         if not ((e2 > 0.0 and sat_pos[2]) or (e2 < 0.0 and sat_neg[2])):
-            k = e2 * 0.14323945
+            k = e2 * fade
             f = 1.0 - k * k
             if f > 0.0:
                 v = integ[2] + f * ki[2] * e2 * dt

@@ -36,8 +36,8 @@ import numpy as np
 from filterpy.kalman import KalmanFilter
 
 from autopilot_emulator.params import Parameters
+from sim_bridge.frames import GRAVITY_M_S2
 
-GRAVITY_M_S2 = 9.80665
 TWO_PI = 2.0 * math.pi
 FUSION_HZ = 5.0
 """Slowest rate of the covariance prediction and measurement fusion, Hz: a fusion runs at each

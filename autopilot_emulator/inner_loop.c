@@ -41,6 +41,9 @@ typedef struct {
     double rate_kp[3], rate_ki[3], rate_kd[3], rate_int_lim[3], rate_alpha, rate_dt;
     double att_kp[3], att_yaw_w, att_rate_lim[3];
     double mdl_f, mdl_a, mdl_a2, mdl_4f, mdl_inv2f;
+    /* Constants of the Python code (configure): control.RATE_I_FADE_S_RAD, and mixer.py's roll
+     * and pitch factors of motors 0 and 2 (motors 1 and 3 mirror them; yaw +1 +1 -1 -1). */
+    double rate_i_fade, mix_r0, mix_p0, mix_r2, mix_p2;
     /* Setpoints, written by the outer loop. */
     double q_sp[4], thrust, yawspeed;
     int landed;
@@ -169,7 +172,7 @@ static void rate(InnerLoop *s, double p, double q, double r) {
     }
     for (int i = 0; i < 3; i++) {
         if ((e[i] > 0.0 && s->sat_pos[i]) || (e[i] < 0.0 && s->sat_neg[i])) continue;
-        double k = e[i] * 0.14323945;
+        double k = e[i] * s->rate_i_fade;
         double f = 1.0 - k * k;
         if (f > 0.0) {
             double v = s->integral[i] + f * s->rate_ki[i] * e[i] * s->rate_dt;
@@ -186,7 +189,8 @@ static double thrust_to_esc(const InnerLoop *s, double t) {
     return (sqrt(s->mdl_a2 + s->mdl_4f * t) - s->mdl_a) * s->mdl_inv2f;
 }
 
-/* QuadXMixer.mix (motor factors: roll -1 1 1 -1, pitch 1 -1 1 -1, yaw 1 1 -1 -1). */
+/* QuadXMixer.mix (motor 1 mirrors motor 0 in roll and pitch, motor 3 mirrors motor 2; yaw
+ * factors 1 1 -1 -1: the symmetry mixer.py checks at import). */
 static void mix(InnerLoop *s) {
     double thrust = s->thrust, roll = s->torque[0], pitch = s->torque[1], yaw = s->torque[2];
     if (!(thrust == thrust && roll == roll && pitch == pitch && yaw == yaw)) {
@@ -198,8 +202,8 @@ static void mix(InnerLoop *s) {
         return;
     }
     int sp[3] = {0, 0, 0}, sn[3] = {0, 0, 0};
-    double a = roll * -1.0 + pitch * 1.0;
-    double b = roll * 1.0 + pitch * 1.0;
+    double a = roll * s->mix_r0 + pitch * s->mix_p0;
+    double b = roll * s->mix_r2 + pitch * s->mix_p2;
     double aa = a >= 0.0 ? a : -a;
     double ab = b >= 0.0 ? b : -b;
     double hi = aa > ab ? aa : ab;
@@ -254,12 +258,11 @@ static void mix(InnerLoop *s) {
 
 /* -- the position loop (PositionController.update, thrust_to_attitude) ---------------- */
 
-#define GRAVITY 9.80665
-
 typedef struct {
     double pos_p[3], vel_p[3], vel_i[3], vel_d[3];
     double hover, thr_min, thr_max, thr_xy_marg, tilt_max, cos_tilt_max;
     double vel_max_xy, vel_max_up, vel_max_dn, veld_alpha, dt;
+    double gravity; /* control.GRAVITY_M_S2 (sim_bridge.frames), m/s^2 */
     double vel_int[3], vel_dot[3], prev_vel[3];
     int has_prev;
     double vel_sp[3], acc_sp[3], thr_sp[3];
@@ -370,13 +373,13 @@ static void position(PositionLoop *c, const double *pos, const double *vel,
     c->acc_sp[0] = ax; c->acc_sp[1] = ay; c->acc_sp[2] = az;
 
     double hover = c->hover;
-    double n = sqrt(ax * ax + ay * ay + GRAVITY * GRAVITY);
-    double b[3] = {-ax / n, -ay / n, GRAVITY / n};
+    double n = sqrt(ax * ax + ay * ay + c->gravity * c->gravity);
+    double b[3] = {-ax / n, -ay / n, c->gravity / n};
     if (tilt_max == tilt_max)
         limit_tilt(b, tilt_max);
     else if (b[2] < c->cos_tilt_max)
         limit_tilt(b, c->tilt_max);
-    double collective = (az * (hover / GRAVITY) - hover) / b[2];
+    double collective = (az * (hover / c->gravity) - hover) / b[2];
     collective = pmin(collective, -c->thr_min);
     double tx = b[0] * collective, ty = b[1] * collective, tz = b[2] * collective;
 
@@ -391,7 +394,7 @@ static void position(PositionLoop *c, const double *pos, const double *vel,
         tx *= k;
         ty *= k;
     }
-    double kprod = GRAVITY / hover;
+    double kprod = c->gravity / hover;
     double ax_prod = tx * kprod, ay_prod = ty * kprod;
     if (ax * ax + ay * ay > ax_prod * ax_prod + ay_prod * ay_prod) {
         double arw = 2.0 / vp[0];
@@ -402,7 +405,7 @@ static void position(PositionLoop *c, const double *pos, const double *vel,
     if (ey == ey) vint[1] += ey * vi[1] * dt;
     if (ez == ez) {
         double v = vint[2] + ez * vi[2] * dt;
-        vint[2] = v > GRAVITY ? GRAVITY : pmax(v, -GRAVITY);
+        vint[2] = v > c->gravity ? c->gravity : pmax(v, -c->gravity);
     }
     c->thr_sp[0] = tx; c->thr_sp[1] = ty; c->thr_sp[2] = tz;
 }
@@ -466,11 +469,15 @@ static double thrust_to_attitude(const double *thr, double yaw, double *q) {
 /* The commander's OFFBOARD tick (Commander.update in OFFBOARD, armed and airborne, with the
  * airframe's health check and the estimate before it), for Loop.offboard_tick. */
 typedef struct {
-    /* FDM units and the airframe's constants (F450Airframe). */
-    double ft_to_m, lat0, lon0, k_north, k_east, crash_speed, flip_cos;
+    /* FDM units and the airframe's constants (F450Airframe.compiled_consts). */
+    double ft_to_m, lat0, lon0, k_north, k_east, crash_speed, flip_cos, wow_contact;
     /* Parameters. */
-    double of_loss_t, xy_vel_max, z_vel_max_up, z_vel_max_dn, yawrate_max, yaw_lim;
+    double of_loss_t, xy_vel_max, z_vel_max_up, z_vel_max_dn, yawrate_max;
     double lnd_z_vel_max, lnd_xy_vel_max, thr_hover, thr_min, dt;
+    /* The commander's constants (compiled.offboard_rules). */
+    double max_accel, yaw_lim, lnd_low_thr_frac, lnd_descend_vel, lnd_descend_below;
+    /* The type_mask bits of x y z vx vy vz afx afy afz yaw yaw_rate (compiled.TYPE_MASK_BITS). */
+    long ign[11];
     int configured;
     /* The OFFBOARD setpoint (PositionTarget). */
     int has_sp, frame_body;
@@ -492,12 +499,12 @@ typedef struct {
  * GPS sample and no fusion due; every other tick is left to Python. */
 #define NAV_MAXH 64
 #define NAV_NOISE 20
-#define NAV_CONSTS 32
+#define NAV_CONSTS 34
 #define NAV_STATE 44
 typedef struct {
     /* SensorSuite constants */
     double tick_s, acc_sig, gyr_sig, ab[3], gb[3], a_gps, q_gps, a_baro, q_baro;
-    double wh, wv, bw, bn, mn, field[3];
+    double wh, wv, bw, bn, mn, field[3], gravity;
     long baro_div, mag_div, gps_div;
     int th_max;
     /* NavigationEstimator constants */
@@ -559,11 +566,11 @@ static int nav_tick(Nav *nv, const double *noise, Py_ssize_t noise_len, double n
     if (!nv->has_prev) {
         fn = 0.0;
         fe = 0.0;
-        fd = -9.80665 * dt;
+        fd = -nv->gravity * dt;
     } else {
         fn = tvel[0] - nv->prev[0];
         fe = tvel[1] - nv->prev[1];
-        fd = tvel[2] - nv->prev[2] - 9.80665 * dt;
+        fd = tvel[2] - nv->prev[2] - nv->gravity * dt;
     }
     nv->has_prev = 1;
     for (int i = 0; i < 3; i++) nv->prev[i] = tvel[i];
@@ -756,8 +763,8 @@ static int tuple_doubles(PyObject *args, Py_ssize_t n, double *out, const char *
 }
 
 static PyObject *loop_configure(LoopObject *self, PyObject *args) {
-    double v[25];
-    if (tuple_doubles(args, 25, v, "configure") < 0) return NULL;
+    double v[30];
+    if (tuple_doubles(args, 30, v, "configure") < 0) return NULL;
     InnerLoop *s = &self->s;
     for (int i = 0; i < 3; i++) {
         s->rate_kp[i] = v[i];
@@ -774,6 +781,11 @@ static PyObject *loop_configure(LoopObject *self, PyObject *args) {
     s->mdl_a2 = v[22];
     s->mdl_4f = v[23];
     s->mdl_inv2f = v[24];
+    s->rate_i_fade = v[25];
+    s->mix_r0 = v[26];
+    s->mix_p0 = v[27];
+    s->mix_r2 = v[28];
+    s->mix_p2 = v[29];
     Py_RETURN_NONE;
 }
 
@@ -830,8 +842,8 @@ static PyObject *loop_set_mode(LoopObject *self, PyObject *args) {
 }
 
 static PyObject *loop_configure_position(LoopObject *self, PyObject *args) {
-    double v[23];
-    if (tuple_doubles(args, 23, v, "configure_position") < 0) return NULL;
+    double v[24];
+    if (tuple_doubles(args, 24, v, "configure_position") < 0) return NULL;
     PositionLoop *c = &self->pc;
     if (!(v[22] > 0.0)) {
         PyErr_SetString(PyExc_ValueError, "position-loop dt must be > 0");
@@ -854,6 +866,7 @@ static PyObject *loop_configure_position(LoopObject *self, PyObject *args) {
     c->vel_max_dn = v[20];
     c->veld_alpha = v[21];
     c->dt = v[22];
+    c->gravity = v[23];
     Py_RETURN_NONE;
 }
 
@@ -907,12 +920,18 @@ static double wrap_pi(double a) { return py_mod(a + M_PI, 2.0 * M_PI) - M_PI; }
 
 static PyObject *loop_configure_offboard(LoopObject *self, PyObject *args) {
     Offboard *o = &self->ob;
-    if (!PyArg_ParseTuple(args, "(ddddddd)(ddddddddddd)", &o->ft_to_m, &o->lat0, &o->lon0,
-                          &o->k_north, &o->k_east, &o->crash_speed, &o->flip_cos, &o->of_loss_t,
-                          &o->xy_vel_max, &o->z_vel_max_up, &o->z_vel_max_dn, &o->yawrate_max,
-                          &o->yaw_lim, &o->lnd_z_vel_max, &o->lnd_xy_vel_max, &o->thr_hover,
-                          &o->thr_min, &o->dt))
+    long *b = o->ign;
+    if (!PyArg_ParseTuple(args, "(dddddddd)(dddddddddd)(ddddd)(lllllllllll)", &o->ft_to_m,
+                          &o->lat0, &o->lon0, &o->k_north, &o->k_east, &o->crash_speed,
+                          &o->flip_cos, &o->wow_contact, &o->of_loss_t, &o->xy_vel_max,
+                          &o->z_vel_max_up, &o->z_vel_max_dn, &o->yawrate_max,
+                          &o->lnd_z_vel_max, &o->lnd_xy_vel_max, &o->thr_hover, &o->thr_min,
+                          &o->dt, &o->max_accel, &o->yaw_lim, &o->lnd_low_thr_frac,
+                          &o->lnd_descend_vel, &o->lnd_descend_below, &b[0], &b[1], &b[2],
+                          &b[3], &b[4], &b[5], &b[6], &b[7], &b[8], &b[9], &b[10])) {
+        o->configured = 0;
         return NULL;
+    }
     o->configured = 1;
     Py_RETURN_NONE;
 }
@@ -950,7 +969,7 @@ static int fast_prepare(LoopObject *self, double now, Prepared *pre) {
     /* F450Airframe._health */
     double total = phi + theta + psi + p + q + r + lat + lon + hagl + fvn + fve + fvd;
     if (!isfinite(total)) return 0;
-    int on_ground = v[12] > 0.5;
+    int on_ground = v[12] > o->wow_contact;
     double speed = o->ft_to_m * sqrt(fvn * fvn + fve * fve + fvd * fvd);
     if (on_ground && !o->was_on_ground) {
         double impact = pmax(speed, o->air_speed);
@@ -993,13 +1012,15 @@ static int fast_prepare(LoopObject *self, double now, Prepared *pre) {
     if (self->bat_drawn >= o->bat_limit) return 0;
     /* Commander._offboard_setpoint. */
     long m = o->mask;
+    const long *ign = o->ign;
     const double *sp = o->sp;
     double nan = NAN;
     double *ps = pre->ps, *vs = pre->vs, *as = pre->as;
-    ps[0] = m & 0x1 ? nan : sp[0]; ps[1] = m & 0x2 ? nan : sp[1]; ps[2] = m & 0x4 ? nan : sp[2];
-    vs[0] = m & 0x8 ? nan : sp[3]; vs[1] = m & 0x10 ? nan : sp[4]; vs[2] = m & 0x20 ? nan : sp[5];
-    as[0] = m & 0x40 ? nan : sp[6]; as[1] = m & 0x80 ? nan : sp[7];
-    as[2] = m & 0x100 ? nan : sp[8];
+    for (int i = 0; i < 3; i++) {
+        ps[i] = m & ign[i] ? nan : sp[i];
+        vs[i] = m & ign[3 + i] ? nan : sp[3 + i];
+        as[i] = m & ign[6 + i] ? nan : sp[6 + i];
+    }
     if (o->frame_body) {
         ps[0] = ps[1] = ps[2] = nan;
         double c = cos(yaw), s = sin(yaw);
@@ -1015,14 +1036,15 @@ static int fast_prepare(LoopObject *self, double now, Prepared *pre) {
         vs[1] = vs[1] / vh * vmax;
     }
     if (vs[2] == vs[2]) vs[2] = pmin(pmax(vs[2], -o->z_vel_max_up), o->z_vel_max_dn);
+    double amax = o->max_accel;
     for (int i = 0; i < 3; i++)
-        if (as[i] == as[i]) as[i] = pmin(pmax(as[i], -20.0), 20.0); /* MAX_ACCEL_M_S2 */
+        if (as[i] == as[i]) as[i] = pmin(pmax(as[i], -amax), amax);
     double yaw_sp = o->yaw_sp, yawspeed = 0.0;
-    if (!(m & 0x400)) yaw_sp = wrap_pi(sp[9]);
-    if (!(m & 0x800)) {
+    if (!(m & ign[9])) yaw_sp = wrap_pi(sp[9]);
+    if (!(m & ign[10])) {
         double ymax = o->yawrate_max;
         yawspeed = pmin(pmax(sp[10], -ymax), ymax);
-        if (m & 0x400) { /* Commander._integrate_yaw */
+        if (m & ign[9]) { /* Commander._integrate_yaw */
             double y = wrap_pi(yaw_sp + yawspeed * o->dt);
             double err = wrap_pi(y - yaw);
             if (fabs(err) > o->yaw_lim) y = wrap_pi(yaw + copysign(o->yaw_lim, err));
@@ -1030,8 +1052,9 @@ static int fast_prepare(LoopObject *self, double now, Prepared *pre) {
         }
     }
     /* Commander._land_detector, airborne: still counting nothing. */
-    double low_thrust = o->thr_min + (o->thr_hover - o->thr_min) * 0.3;
-    int descend = (vs[2] == vs[2] && vs[2] > 0.1) || (ps[2] == ps[2] && ps[2] > pos[2] + 0.3);
+    double low_thrust = o->thr_min + (o->thr_hover - o->thr_min) * o->lnd_low_thr_frac;
+    int descend = (vs[2] == vs[2] && vs[2] > o->lnd_descend_vel) ||
+                  (ps[2] == ps[2] && ps[2] > pos[2] + o->lnd_descend_below);
     int ground_contact = fabs(vel[2]) < o->lnd_z_vel_max &&
                          sqrt(vel[0] * vel[0] + vel[1] * vel[1]) < o->lnd_xy_vel_max && descend;
     if (ground_contact && o->thrust_sp <= low_thrust) return 0;
@@ -1196,6 +1219,8 @@ static PyObject *loop_nav_begin(LoopObject *self, PyObject *args) {
     for (int i = 0; i < 3; i++) nv->field[i] = c[k++];
     nv->baro_div = (long)c[k++]; nv->mag_div = (long)c[k++]; nv->gps_div = (long)c[k++];
     nv->th_max = (int)c[k++];
+    nv->gravity = c[k++];
+    long noise_per_tick = (long)c[k++];
     nv->q_yaw = c[k++]; nv->q_gb = c[k++]; nv->g_dt = c[k++]; nv->noaid = c[k++];
     nv->two_pi = c[k++];
     nv->fuse_every = (long)c[k++];
@@ -1203,6 +1228,11 @@ static PyObject *loop_nav_begin(LoopObject *self, PyObject *args) {
     if (nv->th_max < 1 || nv->th_max > NAV_MAXH || nv->eh_max < 1 || nv->eh_max > NAV_MAXH ||
         nv->baro_div < 1 || nv->mag_div < 1 || nv->gps_div < 1 || nv->fuse_every < 1) {
         PyErr_SetString(PyExc_ValueError, "nav_begin: history lengths or divisors out of range");
+        return NULL;
+    }
+    if (noise_per_tick != NAV_NOISE) {
+        PyErr_Format(PyExc_ValueError, "nav_begin: %ld noise draws per tick, nav_tick reads %d",
+                     noise_per_tick, NAV_NOISE);
         return NULL;
     }
     k = 0;
@@ -1432,7 +1462,7 @@ static int loop_set_bat_limit(LoopObject *self, PyObject *value, void *closure) 
 static PyMethodDef loop_methods[] = {
     {"configure", (PyCFunction)loop_configure, METH_VARARGS,
      "configure(gains): rate kp[3] ki[3] kd[3] int_lim[3] alpha, attitude kp[3] yaw_w "
-     "rate_lim[3], thrust model f a a2 4f inv2f (25 floats)"},
+     "rate_lim[3], thrust model f a a2 4f inv2f, rate_i_fade, mixer r0 p0 r2 p2 (30 floats)"},
     {"set_setpoint", (PyCFunction)(void (*)(void))loop_set_setpoint, METH_FASTCALL,
      "set_setpoint(qw, qx, qy, qz, thrust, yawspeed, landed) from the outer loop"},
     {"set_rates", (PyCFunction)(void (*)(void))loop_set_rates, METH_FASTCALL,
@@ -1446,11 +1476,13 @@ static PyMethodDef loop_methods[] = {
     {"configure_position", (PyCFunction)loop_configure_position, METH_VARARGS,
      "configure_position(gains): pos_p[3] vel_p[3] vel_i[3] vel_d[3] hover thr_min thr_max "
      "thr_xy_marg tilt_max cos_tilt_max vel_max_xy vel_max_up vel_max_dn veld_alpha dt "
-     "(23 floats)"},
+     "gravity (24 floats)"},
     {"configure_offboard", (PyCFunction)loop_configure_offboard, METH_VARARGS,
-     "configure_offboard((ft_to_m, lat0, lon0, k_north, k_east, crash_speed, flip_cos), "
-     "(of_loss_t, xy_vel_max, z_vel_max_up, z_vel_max_dn, yawrate_max, yaw_lim, "
-     "lnd_z_vel_max, lnd_xy_vel_max, thr_hover, thr_min, dt))"},
+     "configure_offboard((ft_to_m, lat0, lon0, k_north, k_east, crash_speed, flip_cos, "
+     "wow_contact), (of_loss_t, xy_vel_max, z_vel_max_up, z_vel_max_dn, yawrate_max, "
+     "lnd_z_vel_max, lnd_xy_vel_max, thr_hover, thr_min, dt), (max_accel, yaw_lim, "
+     "lnd_low_thr_frac, lnd_descend_vel, lnd_descend_below), type_mask bits of (x, y, z, vx, "
+     "vy, vz, afx, afy, afz, yaw, yaw_rate))"},
     {"set_offboard", (PyCFunction)loop_set_offboard, METH_VARARGS,
      "set_offboard(type_mask, body_frame, (x, y, z, vx, vy, vz, afx, afy, afz, yaw, "
      "yaw_rate)): the OFFBOARD setpoint offboard_tick flies"},

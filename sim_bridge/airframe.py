@@ -57,6 +57,9 @@ MOTOR_NAMES = ("front_right", "aft_left", "front_left", "aft_right")
 REST_CG_HEIGHT_M = 0.1524
 """Height of the F450's centre of gravity above the ground when it starts on its gear (0.5 ft:
 the gear contact points are 0.1524 m below the CG in Gear.xml)."""
+WOW_CONTACT_MIN = 0.5
+"""JSBSim's ``gear/wow`` above this: a gear contact point touches the ground (it reads 0 or
+1); the airframe's and the compiled tick's one threshold."""
 
 
 @dataclass(frozen=True)
@@ -295,11 +298,9 @@ class F450Airframe:
         self._get_thrust = [
             node(f"propulsion/engine[{i}]/thrust-lbs").get_double_value for i in range(4)
         ]
-        r_m, r_n = cfg.origin.radii_m()
-        self._lat0 = math.radians(cfg.origin.lat_deg)
-        self._lon0 = math.radians(cfg.origin.lon_deg)
-        self._k_north = r_m
-        self._k_east = r_n * math.cos(self._lat0)
+        self.plane = cfg.origin.tangent_plane()
+        """FDM position and velocity to local NED (``read_position_velocity``)."""
+        self._ned = self.plane.ned
         self._crash_speed = cfg.crash_speed_m_s
         self._flip_cos = math.cos(math.radians(cfg.flip_tilt_deg))
         self.time_s = 0.0
@@ -374,18 +375,12 @@ class F450Airframe:
 
     def read_position_velocity(self) -> tuple[float, float, float, float, float, float]:
         """(north, east, down) in m and (vn, ve, vd) in m/s, around the local origin."""
-        return (
-            (self._get_lat() - self._lat0) * self._k_north,
-            (self._get_lon() - self._lon0) * self._k_east,
-            -self._get_hagl() * FT_TO_M,
-            self._get_vn() * FT_TO_M,
-            self._get_ve() * FT_TO_M,
-            self._get_vd() * FT_TO_M,
-        )
+        return self._ned(self._get_lat(), self._get_lon(), self._get_hagl(), self._get_vn(),
+                         self._get_ve(), self._get_vd())
 
     def on_ground(self) -> bool:
         """True while any gear contact point touches the ground."""
-        return self._get_wow() > 0.5
+        return self._get_wow() > WOW_CONTACT_MIN
 
     def motor_rpm(self) -> tuple[float, float, float, float]:
         g = self._get_rpm
@@ -424,9 +419,14 @@ class F450Airframe:
         crash = self.crashed
         if crash is None:
             crash = self._health(phi, theta, psi, lat, lon, hagl, vn, ve, vd)
-        return crash, ((lat - self._lat0) * self._k_north, (lon - self._lon0) * self._k_east,
-                       -hagl * FT_TO_M, vn * FT_TO_M, ve * FT_TO_M, vd * FT_TO_M), (phi, theta,
-                                                                                   psi)
+        return crash, self._ned(lat, lon, hagl, vn, ve, vd), (phi, theta, psi)
+
+    def compiled_consts(self) -> tuple[float, ...]:
+        """(ft_to_m, lat0, lon0, k_north, k_east, crash_speed, flip_cos, wow_contact): what
+        ``Loop.configure_offboard`` takes of the airframe for its copy of ``_health`` and
+        ``read_position_velocity``."""
+        return (*self.plane.compiled_consts(), self._crash_speed, self._flip_cos,
+                WOW_CONTACT_MIN)
 
     def _health(self, phi: float, theta: float, psi: float, lat: float, lon: float,
                 hagl: float, vn: float, ve: float, vd: float) -> str | None:
@@ -436,7 +436,7 @@ class F450Airframe:
         if not math.isfinite(total):
             self.crashed = "nonfinite_state"
             return self.crashed
-        on_ground = self._get_wow() > 0.5
+        on_ground = self._get_wow() > WOW_CONTACT_MIN
         speed = FT_TO_M * math.sqrt(vn * vn + ve * ve + vd * vd)
         if on_ground and not self._was_on_ground:
             # The stiff gear can reverse the velocity between two checks: the impact speed is

@@ -24,6 +24,9 @@ WGS84_E2 = WGS84_F * (2.0 - WGS84_F)
 FT_TO_M = 0.3048
 M_TO_FT = 1.0 / FT_TO_M
 LBF_TO_N = 4.4482216152605
+GRAVITY_M_S2 = 9.80665
+"""Standard gravity, m/s^2 [CGPM 1901; PX4 CONSTANTS_ONE_G]: the controllers', the sensors'
+and the estimator's one value (the compiled loop is configured with it)."""
 
 
 def quat_from_euler(roll: float, pitch: float, yaw: float) -> Quat:
@@ -170,6 +173,35 @@ def enu_to_ned(v: Vec3) -> Vec3:
     return (v[1], v[0], -v[2])
 
 
+@dataclass(frozen=True, slots=True)
+class FdmTangentPlane:
+    """JSBSim's position and velocity (geodetic latitude and longitude in rad, height above
+    ground in ft, NED velocity in ft/s) in the local NED frame of an origin (flat earth, the
+    origin's radii of curvature): the one conversion the airframe makes and the compiled
+    OFFBOARD tick (inner_loop.c, configured with ``compiled_consts``) repeats."""
+
+    lat0_rad: float
+    """Latitude of the origin, rad."""
+    lon0_rad: float
+    """Longitude of the origin, rad."""
+    north_m_per_rad: float
+    """Metres north per radian of latitude (meridian radius of curvature)."""
+    east_m_per_rad: float
+    """Metres east per radian of longitude (prime-vertical radius times cos latitude)."""
+
+    def ned(self, lat_rad: float, lon_rad: float, hagl_ft: float, vn_fps: float,
+            ve_fps: float, vd_fps: float) -> tuple[float, float, float, float, float, float]:
+        """(north, east, down) in m and (vn, ve, vd) in m/s."""
+        return ((lat_rad - self.lat0_rad) * self.north_m_per_rad,
+                (lon_rad - self.lon0_rad) * self.east_m_per_rad,
+                -hagl_ft * FT_TO_M, vn_fps * FT_TO_M, ve_fps * FT_TO_M, vd_fps * FT_TO_M)
+
+    def compiled_consts(self) -> tuple[float, float, float, float, float]:
+        """(ft_to_m, lat0, lon0, k_north, k_east) as ``Loop.configure_offboard`` takes them."""
+        return (FT_TO_M, self.lat0_rad, self.lon0_rad, self.north_m_per_rad,
+                self.east_m_per_rad)
+
+
 @dataclass(frozen=True)
 class GeoOrigin:
     """The geodetic point at which the local NED frame has its origin (on the ground surface)."""
@@ -195,6 +227,12 @@ class GeoOrigin:
         north = math.radians(lat_deg - self.lat_deg) * r_m
         east = math.radians(lon_deg - self.lon_deg) * r_n * math.cos(math.radians(self.lat_deg))
         return north, east, self.alt_m - alt_m
+
+    def tangent_plane(self) -> FdmTangentPlane:
+        """The FDM's geodetic state to this origin's local NED frame (``FdmTangentPlane``)."""
+        r_m, r_n = self.radii_m()
+        lat0 = math.radians(self.lat_deg)
+        return FdmTangentPlane(lat0, math.radians(self.lon_deg), r_m, r_n * math.cos(lat0))
 
     def geodetic_from_ned(self, north: float, east: float, down: float) -> Vec3:
         """(lat_deg, lon_deg, alt_m) of a local NED point; inverse of ned_from_geodetic."""

@@ -31,7 +31,8 @@ from typing import Any
 
 import numpy as np
 
-GRAVITY_M_S2 = 9.80665
+from sim_bridge.frames import GRAVITY_M_S2
+
 EARTH_FIELD_NED_GAUSS = (0.216, 0.0, 0.424)
 """Earth's magnetic field at PX4 SITL's home (Zurich, WMM: 21.6 uT north, 42.4 uT down,
 declination ~3 deg taken as 0: the estimator assumes the same field)."""
@@ -340,7 +341,8 @@ class SensorSuite:
                 self._a_gps, self._q_gps, self._a_baro, self._q_baro, p.gps_wander_h_m,
                 p.gps_wander_v_m, p.baro_wander_m, p.baro_noise_m, p.mag_noise_gauss,
                 *EARTH_FIELD_NED_GAUSS, float(self._baro_div), float(self._mag_div),
-                float(self._gps_div), float(self.gps_delay_ticks + 1))
+                float(self._gps_div), float(self.gps_delay_ticks + 1), GRAVITY_M_S2,
+                float(_NOISE_PER_TICK))
 
     def compiled_state(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
         """(state, flat GPS history) for the compiled tick; layout in inner_loop.c."""
