@@ -7,7 +7,6 @@ import math
 
 import pytest
 
-from autopilot_emulator import compiled
 from autopilot_emulator.messages import NavState, PositionTarget
 from autopilot_emulator.params import ParameterError, Parameters
 from sim_bridge.battery import (
@@ -18,12 +17,10 @@ from sim_bridge.battery import (
     BatteryConfig,
 )
 from sim_bridge.lockstep import LockstepSim
+from tests.compiled_helpers import needs_compiler
 from tests.flight_helpers import ARM, LAND, Flight
 from tests.mavlink_helpers import Rig, of_type, texts
 
-needs_compiler = pytest.mark.skipif(not compiled.available(),
-                                    reason=f"no compiled inner loop: "
-                                           f"{compiled.unavailable_reason()}")
 PACK_R_OHM = 4 * 0.005
 """The default pack's internal resistance (BAT1_N_CELLS x BAT1_R_INTERNAL), ohm."""
 CAPACITY_AS = 5000 * AMP_SECONDS_PER_MAH

@@ -7,8 +7,13 @@ yaw, landing and disarm. Every ESC command and every state must agree to the las
 
 from __future__ import annotations
 
+import collections
+import dataclasses
+import functools
 import math
+import random
 import warnings
+from typing import Any
 
 import pytest
 
@@ -16,11 +21,8 @@ from autopilot_emulator import compiled
 from autopilot_emulator.autopilot import Autopilot
 from autopilot_emulator.messages import NavState, PositionTarget
 from sim_bridge import native
+from tests.compiled_helpers import needs_compiler
 from tests.flight_helpers import LAND, Flight
-
-needs_compiler = pytest.mark.skipif(not compiled.available(),
-                                    reason=f"no compiled inner loop: "
-                                           f"{compiled.unavailable_reason()}")
 
 
 def _record(inner_loop: str, every_step: bool = True
@@ -335,3 +337,399 @@ def test_rearmed_between_ticks_keeps_the_motors_off_till_the_next_tick() -> None
     python, fast = run(False), run(True)
     assert python[:3] == [(0.0, 0.0, 0.0, 0.0)] * 3
     assert fast == python
+
+
+# -- the compiled OFFBOARD tick, one tick at a time, against the Python reference ---------------
+
+_FDM = ("p", "q", "r", "phi", "theta", "psi", "lat", "lon", "hagl", "vn", "ve", "vd", "wow")
+"""The FDM reads of the compiled tick (``Loop.bind``'s getters), in order."""
+
+
+@dataclasses.dataclass
+class _Case:
+    """One tick's inputs: the FDM reads and the tick state both sides start from."""
+
+    fdm: dict[str, float]
+    now: float
+    sp: PositionTarget
+    sp_age: float
+    """Age of the setpoint (the OFFBOARD stream's last message), s."""
+    yaw_sp: float
+    thrust_sp: float
+    was_on_ground: bool = False
+    air_speed: float = 0.0
+
+
+class _TickPair:
+    """A compiled autopilot, its OFFBOARD tick in C, and a Python-backend one (the reference),
+    each on an F450 whose FDM reads are this object's ``fdm`` (the airframes' getters are
+    replaced; their FDMs never run). ``tick`` puts both in one tick state and runs one
+    position-loop tick on each."""
+
+    def __init__(self) -> None:
+        self.fdm = dict.fromkeys(_FDM, 0.0)
+        self.renew()
+        self.params = self.sides[0].autopilot.params
+        self.plane = self.sides[0].airframe.plane
+
+    def renew(self) -> None:
+        """Both vehicles anew (after a crash or a failsafe of the reference)."""
+        from sim_bridge.airframe import AirframeConfig
+        from sim_bridge.lockstep import LockstepSim, Vehicle
+
+        self.sides: list[Vehicle] = []
+        for backend in ("compiled", "python"):
+            sim = LockstepSim(inner_loop=backend)
+            v = sim.add_vehicle(AirframeConfig(start_alt_m=20.0), airborne=True)
+            af = v.airframe
+            for name in _FDM:
+                setattr(af, f"_get_{name}", functools.partial(self.fdm.__getitem__, name))
+            if backend == "compiled":
+                c = v.autopilot._c
+                assert c is not None
+                c.bind(tuple(getattr(af, f"_get_{k}") for k in _FDM), tuple(af._esc), af._run)
+                v.autopilot.enable_fast_tick(af)
+            self.sides.append(v)
+
+    def tick(self, case: _Case) -> tuple[bool | None, tuple, tuple]:  # type: ignore[type-arg]
+        """(the compiled tick ran: True, declined: False, the setpoint refused: None; the
+        compiled side's results, the reference's)."""
+        self.fdm.update(case.fdm)
+        now, sp, sp_age = case.now, case.sp, case.sp_age
+        accepted = []
+        for v in self.sides:
+            ap, cmd, af = v.autopilot, v.autopilot.commander, v.airframe
+            accepted.append(cmd.set_position_target(sp, now - sp_age).accepted)
+            if not accepted[-1]:
+                continue
+            if cmd.nav_state is not NavState.OFFBOARD:
+                assert cmd.set_mode(NavState.OFFBOARD, now - sp_age).accepted
+            cmd._yaw_sp = case.yaw_sp
+            cmd.thrust_sp = case.thrust_sp
+            cmd._landed_timer = 0.0
+            af._was_on_ground = case.was_on_ground
+            af._air_speed = case.air_speed
+            af.time_s = now
+            ap._fixed_esc = None
+            ap.pos_ctrl.reset()
+            if ap._c is not None:
+                ap._c.reset_position()
+        assert accepted[0] == accepted[1], sp
+        if not accepted[0]:
+            return None, (), ()
+        c_side, p_side = self.sides
+        ran = c_side.autopilot._fast_tick(now)
+        assert not p_side.autopilot._outer(p_side.airframe)
+        out = []
+        for v in self.sides:
+            ap, cmd, af = v.autopilot, v.autopilot.commander, v.airframe
+            if ap._c is not None:
+                st = ap._c.state()
+                pos = (st["vel_sp"], st["acc_sp"], st["thr_sp"], st["vel_int"])
+            else:
+                pc = ap.pos_ctrl
+                pos = (pc.vel_sp, pc.acc_sp, pc.thr_sp, tuple(pc.vel_int))
+            out.append((cmd._yaw_sp, ap.yawspeed, ap.thrust, cmd.thrust_sp, ap.q_sp,
+                        cmd.est.pos, cmd.est.vel, cmd.est.roll, cmd.est.pitch, cmd.est.yaw,
+                        af._was_on_ground, af._air_speed, *pos))
+        return ran, out[0], out[1]
+
+    def reference_did_more(self) -> str:
+        """What the reference's tick did beyond the compiled tick's path ('' for nothing)."""
+        v = self.sides[1]
+        cmd = v.autopilot.commander
+        if v.airframe.crashed is not None:
+            return "crash"
+        if cmd.nav_state is not NavState.OFFBOARD:
+            return "failsafe"
+        if cmd._landed_timer > 0.0:
+            return "land detector"
+        return ""
+
+
+def _flat(t: object) -> list[object]:
+    return [y for x in t for y in _flat(x)] if isinstance(t, tuple) else [t]
+
+
+def _same(a: tuple, b: tuple) -> bool:  # type: ignore[type-arg]
+    """Equal to the bit, NaN equal to NaN (free setpoint components)."""
+    fa, fb = _flat(a), _flat(b)
+    return len(fa) == len(fb) and all(
+        x == y or (isinstance(x, float) and isinstance(y, float) and x != x and y != y)
+        for x, y in zip(fa, fb, strict=True))
+
+
+def _fly_cases(pair: _TickPair, cases: list[_Case]) -> list[str]:
+    """Every case through both ticks: where the compiled one ran, the results are identical
+    to the bit and the reference did nothing more; where it declined, the reference did
+    something else (a crash, a failsafe, the land detector's count). Returns each case's
+    outcome: "compiled", "refused" (the setpoint, by both) or the reason of the decline."""
+    outcome: list[str] = []
+    for i, case in enumerate(cases):
+        ran, got, want = pair.tick(case)
+        if ran is None:
+            key = "refused"
+        elif ran:
+            assert pair.reference_did_more() == "", (i, case)
+            assert _same(got, want), (i, case, got, want)
+            key = "compiled"
+        else:
+            key = pair.reference_did_more()
+            assert key, f"case {i}: the compiled tick declined a plain tick: {case}"
+        outcome.append(key)
+        if key in ("crash", "failsafe"):
+            pair.renew()
+    return outcome
+
+
+def _fdm(rng: random.Random, pair: _TickPair, **fixed: float) -> dict[str, float]:
+    """An airborne FDM state (ft, ft/s, rad): any heading (beyond +-pi: the wrap), moderate
+    tilt, a position within ~1.3 km of the origin and speeds beyond every setpoint limit."""
+    u = rng.uniform
+    plane = pair.plane
+    fdm = {"p": u(-1, 1), "q": u(-1, 1), "r": u(-2, 2), "phi": u(-0.6, 0.6),
+           "theta": u(-0.6, 0.6), "psi": u(-2 * math.pi, 2 * math.pi),
+           "lat": plane.lat0_rad + u(-2e-4, 2e-4), "lon": plane.lon0_rad + u(-2e-4, 2e-4),
+           "hagl": u(3.0, 300.0), "vn": u(-60, 60), "ve": u(-60, 60), "vd": u(-20, 20),
+           "wow": 0.0}
+    fdm.update(fixed)
+    return fdm
+
+
+def _case(rng: random.Random, pair: _TickPair, i: int, sp: PositionTarget,
+          **over: Any) -> _Case:
+    """Tick ``i``'s inputs: a random FDM, ``sp`` and a tick state (a fresh stream, a yaw
+    setpoint anywhere, a thrust above the land detector's low thrust), ``over`` replacing."""
+    case = _Case(_fdm(rng, pair), 60.0 + 0.02 * i, sp, rng.uniform(0.0, 0.5),
+                 rng.uniform(-math.pi, math.pi), rng.uniform(0.3, 0.9))
+    return dataclasses.replace(case, **over)
+
+
+_FIELDS = ("x", "y", "z", "vx", "vy", "vz", "afx", "afy", "afz", "yaw", "yaw_rate")
+
+
+def _setpoint(rng: random.Random, mask: int, frame: int, scale: float = 1.0) -> PositionTarget:
+    """Every field set, beyond its clamp by up to ``scale`` times: horizontal speed to 3x
+    MPC_XY_VEL_MAX, vertical beyond both MPC_Z_VEL_MAX_*, acceleration to 4x MAX_ACCEL_M_S2,
+    yaw rate to 3x MC_YAWRATE_MAX, yaw beyond +-pi."""
+    u = rng.uniform
+    k = scale
+    values = (u(-500, 500), u(-500, 500), u(-100, 5), u(-36, 36) * k, u(-36, 36) * k,
+              u(-10, 10) * k, u(-80, 80) * k, u(-80, 80) * k, u(-80, 80) * k,
+              u(-2 * math.pi, 2 * math.pi), u(-10.5, 10.5) * k)
+    return PositionTarget(frame, mask, **dict(zip(_FIELDS, values, strict=True)))
+
+
+@needs_compiler
+def test_compiled_tick_clamps_every_setpoint_field_as_the_commander() -> None:
+    """Setpoints beyond every clamp of Commander._offboard_setpoint (horizontal and vertical
+    speed, acceleration, yaw rate), in LOCAL_NED and BODY_NED, on random FDM states (the
+    lat/lon -> NED conversion, the heading's wrap): the compiled tick's estimate, yaw
+    setpoint, yaw rate, position-loop setpoints and attitude setpoint equal the Python
+    reference's to the bit, and some of each clamp was exceeded."""
+    from autopilot_emulator.commander import MAX_ACCEL_M_S2
+    from autopilot_emulator.messages import FRAME_BODY_NED, FRAME_LOCAL_NED, IGNORE_YAW
+
+    rng = random.Random(15)
+    pair = _TickPair()
+    cases: list[_Case] = []
+    for i in range(600):
+        frame = FRAME_BODY_NED if i % 3 == 0 else FRAME_LOCAL_NED
+        mask = rng.choice((0, IGNORE_YAW, 0x7, 0x7 | IGNORE_YAW, 0x38, 0x1C0))
+        cases.append(_case(rng, pair, i, _setpoint(rng, mask, frame)))
+    assert _fly_cases(pair, cases) == ["compiled"] * len(cases)
+    sps = [c.sp for c in cases]
+    p = pair.params
+    assert sum(math.hypot(s.vx, s.vy) > p["MPC_XY_VEL_MAX"] for s in sps) > 100
+    assert sum(s.vz < -p["MPC_Z_VEL_MAX_UP"] for s in sps) > 50
+    assert sum(s.vz > p["MPC_Z_VEL_MAX_DN"] for s in sps) > 50
+    assert sum(abs(s.afx) > MAX_ACCEL_M_S2 for s in sps) > 100
+    assert sum(abs(s.yaw_rate) > math.radians(p["MC_YAWRATE_MAX"]) for s in sps) > 100
+
+
+@needs_compiler
+def test_compiled_tick_reads_every_type_mask_as_the_commander() -> None:
+    """Every combination of the 11 type_mask bits the commander reads (force 0x200 is
+    refused), in both frames: the same acceptance, and where accepted the same tick."""
+    from autopilot_emulator.messages import FORCE_SETPOINT, FRAME_BODY_NED, FRAME_LOCAL_NED
+
+    rng = random.Random(2048)
+    pair = _TickPair()
+    bits = compiled.TYPE_MASK_BITS
+    assert len(set(bits)) == 11 and FORCE_SETPOINT not in bits
+    cases: list[_Case] = []
+    for combo in range(1 << len(bits)):
+        mask = sum(b for j, b in enumerate(bits) if combo >> j & 1)
+        for frame in (FRAME_LOCAL_NED, FRAME_BODY_NED):
+            cases.append(_case(rng, pair, len(cases), _setpoint(rng, mask, frame, 0.5)))
+    outcome = collections.Counter(_fly_cases(pair, cases))
+    # Refused: nothing in use (LOCAL_NED: 4 yaw combinations; BODY_NED, where position does
+    # not count: 8 x 4); every other setpoint flies the compiled tick.
+    assert outcome == {"compiled": 4096 - 36, "refused": 36}, outcome
+
+
+@needs_compiler
+def test_compiled_tick_yaw_lead_bound_as_the_commander() -> None:
+    """A yaw rate without a yaw (Commander._integrate_yaw): the integrated setpoint just
+    inside and just beyond YAW_SP_MAX_LEAD_RAD of the heading, across +-pi."""
+    from autopilot_emulator.commander import YAW_SP_MAX_LEAD_RAD
+    from autopilot_emulator.messages import IGNORE_YAW
+    from sim_bridge.frames import wrap_pi
+
+    rng = random.Random(30)
+    pair = _TickPair()
+    dt = pair.sides[0].autopilot.position_dt
+    cases: list[_Case] = []
+    for i in range(400):
+        fdm = _fdm(rng, pair, psi=rng.choice((math.pi - 0.01, -math.pi + 0.01,
+                                               rng.uniform(-math.pi, math.pi))))
+        rate = rng.uniform(-3.0, 3.0)
+        lead = YAW_SP_MAX_LEAD_RAD * rng.choice((1.0, -1.0)) + rng.choice(
+            (-1e-12, 1e-12, -1e-9, 1e-9, -1e-6, 1e-6, 0.0))
+        yaw_sp = wrap_pi(wrap_pi(fdm["psi"]) + lead - rate * dt)
+        sp = PositionTarget.velocity_ned(rng.uniform(-5, 5), rng.uniform(-5, 5), 0.0,
+                                         yaw_rate=rate)
+        assert sp.type_mask & IGNORE_YAW
+        cases.append(_case(rng, pair, i, sp, yaw_sp=yaw_sp, fdm=fdm))
+    assert _fly_cases(pair, cases) == ["compiled"] * len(cases)
+    held = sum(abs(wrap_pi(c.yaw_sp + c.sp.yaw_rate * dt - wrap_pi(c.fdm["psi"])))
+               > YAW_SP_MAX_LEAD_RAD for c in cases)
+    assert 100 < held < 300  # both sides of the bound
+
+
+@needs_compiler
+def test_compiled_tick_hands_the_land_detector_to_python_at_its_thresholds() -> None:
+    """Slow near the ground with a descending setpoint: each land-detector condition (the
+    velocity setpoint's LAND_DESCEND_VEL_M_S, the position setpoint's LAND_DESCEND_BELOW_M,
+    the low thrust LAND_LOW_THRUST_FRACTION, LNDMC_Z_VEL_MAX, LNDMC_XY_VEL_MAX) just met and
+    just missed, the others met: the compiled tick declines exactly where the reference's
+    land detector starts counting, and otherwise flies the same tick."""
+    from autopilot_emulator import commander as cm
+    from autopilot_emulator.messages import IGNORE_YAW_RATE
+    from sim_bridge.frames import M_TO_FT
+
+    rng = random.Random(4)
+    pair = _TickPair()
+    p = pair.params
+    low = p["MPC_THR_MIN"] + (p["MPC_THR_HOVER"] - p["MPC_THR_MIN"]) * cm.LAND_LOW_THRUST_FRACTION
+    up, down = -math.inf, math.inf
+
+    def near(x: float) -> tuple[float, float]:
+        """(just below, just above) x: one ulp or a little more."""
+        d = rng.choice((0.0, 1e-12, 1e-9)) * max(abs(x), 1.0)
+        return math.nextafter(x - d, down), math.nextafter(x + d, up)
+
+    cases: list[_Case] = []
+    for i in range(1200):
+        which = i % 5
+        below, above = near({0: cm.LAND_DESCEND_VEL_M_S, 1: cm.LAND_DESCEND_BELOW_M, 2: low,
+                             3: p["LNDMC_Z_VEL_MAX"], 4: p["LNDMC_XY_VEL_MAX"]}[which])
+        hit = rng.random() < 0.5
+        value = (below, above)[hit]
+        vz_fps = rng.uniform(-0.2, 0.2) * M_TO_FT
+        vh = rng.uniform(0.0, 1.4)
+        thrust = low if rng.random() < 0.5 else rng.uniform(0.05, low)
+        fdm = _fdm(rng, pair, hagl=rng.uniform(0.5, 3.0), vd=vz_fps)
+        if which == 3:  # |vz| just under / over LNDMC_Z_VEL_MAX (as read: fps -> m/s)
+            vz_fps = rng.choice((1, -1)) * value * M_TO_FT
+            fdm["vd"] = vz_fps
+        course = rng.uniform(-math.pi, math.pi)
+        if which == 4:
+            vh = value
+        fdm["vn"], fdm["ve"] = vh * math.cos(course) * M_TO_FT, vh * math.sin(course) * M_TO_FT
+        if which == 2:
+            thrust = value
+        if which == 1:  # a position setpoint ``value`` below the estimate
+            d_est = pair.plane.ned(fdm["lat"], fdm["lon"], fdm["hagl"], 0.0, 0.0, 0.0)[2]
+            sp = PositionTarget.position_ned(0.0, 0.0, d_est + value, yaw=0.0)
+        else:
+            vd_sp = value if which == 0 else rng.uniform(0.2, 1.0)
+            sp = PositionTarget(type_mask=0x7 | 0x1C0 | IGNORE_YAW_RATE, vx=0.0, vy=0.0,
+                                vz=vd_sp, yaw=0.5)
+        cases.append(_case(rng, pair, i, sp, thrust_sp=thrust, fdm=fdm))
+    outcome = _fly_cases(pair, cases)
+    for which in range(5):  # each threshold met and missed, the tick counted and compiled
+        got = collections.Counter(outcome[which::5])
+        assert set(got) == {"compiled", "land detector"} and min(got.values()) > 40, (which,
+                                                                                      got)
+
+
+@needs_compiler
+def test_compiled_tick_hands_crashes_and_stream_loss_to_python_at_their_thresholds() -> None:
+    """The airframe's health check (a touchdown just under / over the crash speed, at the
+    wow threshold; a tilt at the flip limit; a non-finite read) and the commander's
+    OFFBOARD loss (a setpoint just under / over COM_OF_LOSS_T old): the compiled tick
+    declines exactly where the reference crashes or fails safe."""
+    from sim_bridge.airframe import WOW_CONTACT_MIN
+    from sim_bridge.frames import M_TO_FT
+
+    rng = random.Random(100)
+    pair = _TickPair()
+    af = pair.sides[1].airframe
+    crash = af._crash_speed
+    loss = pair.params["COM_OF_LOSS_T"]
+    cases: list[_Case] = []
+    for i in range(240):
+        which = i % 4
+        side = rng.choice((math.nextafter(1.0, 0.0), 1.0, math.nextafter(1.0, 2.0), 0.999,
+                           1.001))
+        case = _case(rng, pair, i, PositionTarget.velocity_ned(1.0, -1.0, 0.5, yaw=1.0))
+        fdm = case.fdm
+        if which == 0:  # touchdown at ``side`` times the crash speed (now or last check)
+            fdm["wow"] = rng.choice((WOW_CONTACT_MIN, math.nextafter(WOW_CONTACT_MIN, 1.0),
+                                     1.0))
+            speed = crash * side
+            if rng.random() < 0.5:
+                fdm["vn"], fdm["ve"], fdm["vd"] = 0.0, 0.0, speed * M_TO_FT
+            else:
+                fdm["vn"], fdm["ve"], fdm["vd"] = 0.0, 0.0, 0.1 * M_TO_FT
+                case.air_speed = speed
+        elif which == 1:  # a tilt at ``side`` times the flip limit's angle
+            angle = math.acos(af._flip_cos) * side
+            fdm["phi"], fdm["theta"] = (angle, 0.0) if rng.random() < 0.5 else (0.0, angle)
+        elif which == 2:  # one FDM read not finite
+            fdm[rng.choice(_FDM[:12])] = rng.choice((math.nan, math.inf, -math.inf))
+        else:  # the stream ``side`` times COM_OF_LOSS_T old
+            case.sp_age = loss * side
+        cases.append(case)
+    outcome = _fly_cases(pair, cases)
+    want = ({"compiled", "crash"}, {"compiled", "crash"}, {"crash"}, {"compiled", "failsafe"})
+    for which in range(4):
+        got = collections.Counter(outcome[which::4])
+        assert set(got) == want[which] and min(got.values()) > 5, (which, got)
+
+
+def test_tangent_plane_is_the_origin_s_flat_earth() -> None:
+    """FdmTangentPlane (the airframe's and, by its constants, the compiled tick's lat/lon ->
+    NED) agrees with GeoOrigin.ned_from_geodetic, feet and ft/s to metres."""
+    from sim_bridge.frames import FT_TO_M, GeoOrigin
+
+    origin = GeoOrigin()
+    plane = origin.tangent_plane()
+    for dn, de in ((0.0, 0.0), (120.0, -45.0), (-800.0, 1300.0)):
+        lat, lon, _ = origin.geodetic_from_ned(dn, de, 0.0)
+        n, e, d, vn, ve, vd = plane.ned(math.radians(lat), math.radians(lon), 10.0, 1.0, -2.0,
+                                        3.0)
+        assert n == pytest.approx(dn, abs=1e-6) and e == pytest.approx(de, abs=1e-6)
+        assert (d, vn, ve, vd) == (-10.0 * FT_TO_M, FT_TO_M, -2.0 * FT_TO_M, 3.0 * FT_TO_M)
+    assert plane.compiled_consts() == (FT_TO_M, plane.lat0_rad, plane.lon0_rad,
+                                       plane.north_m_per_rad, plane.east_m_per_rad)
+
+
+def test_a_missing_compiled_loop_skips_locally_and_fails_in_ci(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """Without the compiled loop an equivalence test skips on a developer's machine and fails,
+    with the reason, where CI is set (CI=true, as CI services set it)."""
+    from tests.compiled_helpers import require_compiled
+
+    monkeypatch.setattr(compiled, "_module", None)
+    monkeypatch.setattr(compiled, "_error", "no C compiler (set CC or install cc/gcc)")
+    monkeypatch.delenv("CI", raising=False)
+    with pytest.raises(pytest.skip.Exception, match="no C compiler"):
+        require_compiled()
+    monkeypatch.setenv("CI", "false")
+    with pytest.raises(pytest.skip.Exception):
+        require_compiled()
+    monkeypatch.setenv("CI", "true")
+    with pytest.raises(pytest.fail.Exception, match="CI is set.*no C compiler|no C compiler.*CI"):
+        require_compiled()

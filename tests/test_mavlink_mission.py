@@ -862,11 +862,10 @@ def test_geofence_and_link_loss_act_on_the_compiled_path_as_on_the_python_one(fa
     """``LockstepSim.advance`` in long stretches (the environments' path): with a geofence or a
     watched GCS link the compiled OFFBOARD tick declines, so the breach is caught in the same
     tick as on the Python reference, and the flights are identical to the bit."""
-    from autopilot_emulator import compiled
+    from tests.compiled_helpers import require_compiled
     from tests.flight_helpers import Flight
 
-    if not compiled.available():
-        pytest.skip("no compiled inner loop")
+    require_compiled()
 
     def run(fast_ticks: bool) -> tuple[list[tuple[float, ...]], Flight]:
         f = Flight(params={"GF_MAX_HOR_DIST": 15.0, "GF_ACTION": 2}, inner_loop="compiled")

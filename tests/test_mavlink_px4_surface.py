@@ -487,13 +487,14 @@ def fly_body_rates(inner_loop: str) -> tuple[tuple[float, ...], Any]:
 
 def test_body_rate_offboard_flies_the_rates_on_both_backends() -> None:
     from autopilot_emulator import compiled
+    from tests.compiled_helpers import in_ci
 
     state, f = fly_body_rates("python")
     roll_after_first = state[-1]
     assert math.degrees(roll_after_first) == pytest.approx(30.0 * 1.0, abs=4.0)
     assert abs(math.degrees(state[6])) < 4.0  # rolled back
     assert f.cmd.nav_state is NavState.OFFBOARD
-    if compiled.available():
+    if compiled.available() or in_ci():  # in CI the compiled path must be there
         assert fly_body_rates("compiled")[0] == state  # bit for bit
 
 
