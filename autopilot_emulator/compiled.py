@@ -1,5 +1,6 @@
-"""The control cascade (position, attitude, rate, mixer) compiled from ``inner_loop.c`` as a
-CPython extension.
+"""The control cascade (position, attitude, rate, mixer) compiled from ``inner_loop_core.c``
+(the numerics) and ``inner_loop.c`` (the Python bindings and the OFFBOARD tick) as one CPython
+extension.
 
 The inner loop runs every physics step for every drone: in Python it was the largest share of
 an environment step after the FDM itself; the position loop followed. The C port does the
@@ -7,9 +8,9 @@ same arithmetic in the same order, so a compiled and a Python autopilot give bit
 flights (``tests/test_inner_loop.py``); its ``advance`` also runs whole frames (inner loop,
 ESC writes, JSBSim's run) without returning to the interpreter. The module is compiled on
 first use (``sim_bridge.native``: the system C compiler and the running Python's headers,
-into the user cache folder, by a hash of source, flags and interpreter). Where that fails,
-``available()`` is False with the reason in ``unavailable_reason()``, and ``Autopilot`` falls
-back to the Python reference.
+into the user cache folder, by a hash of both sources, the header, flags and interpreter).
+Where that fails, ``available()`` is False with the reason in ``unavailable_reason()``, and
+``Autopilot`` falls back to the Python reference.
 """
 
 from __future__ import annotations
@@ -28,7 +29,13 @@ from autopilot_emulator.mixer import PITCH_FACTORS, ROLL_FACTORS, QuadXMixer
 from sim_bridge import native
 from sim_bridge.frames import GRAVITY_M_S2
 
-SOURCE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "inner_loop.c")
+_HERE = os.path.dirname(os.path.abspath(__file__))
+SOURCE = os.path.join(_HERE, "inner_loop.c")
+"""The bindings and the OFFBOARD tick."""
+CORE_SOURCES = (os.path.join(_HERE, "inner_loop_core.c"),)
+"""The numerics, linked into the same extension."""
+CORE_HEADERS = (os.path.join(_HERE, "inner_loop_core.h"),)
+"""Included by both; in the cache key with the sources."""
 CFLAGS = native.CFLAGS
 MODULE_NAME = "autopilot_emulator._inner_loop"
 
@@ -42,7 +49,8 @@ def _compiler() -> str | None:
 
 def _build() -> str:
     """Path of the compiled module, compiling it if this source has not been built yet."""
-    return native.build(SOURCE, "counterdrone-inner-loop", CFLAGS)
+    return native.build((SOURCE, *CORE_SOURCES), "counterdrone-inner-loop", CFLAGS,
+                        headers=CORE_HEADERS)
 
 
 def load() -> ModuleType | None:

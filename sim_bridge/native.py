@@ -1,9 +1,10 @@
 """C extensions of the project built on first use (the compiled control loop, the raster).
 
 Each is compiled with the system C compiler (``$CC``, else ``cc``) and the running Python's
-headers into the user cache folder, named by a hash of the source, flags and interpreter,
-built under a scratch name and renamed into place (parallel processes are safe). Where that
-fails the caller gets the reason and falls back to its Python or open3d path.
+headers into the user cache folder, named by a hash of its sources and headers, the flags and
+the interpreter, built under a scratch name and renamed into place (parallel processes are
+safe). Where that fails the caller gets the reason and falls back to its Python or open3d
+path.
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ import sys
 import sysconfig
 import tempfile
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from types import ModuleType
 
 from sim_bridge.cache import cache_dir
@@ -31,11 +32,17 @@ def compiler() -> str | None:
     return shutil.which(os.environ.get("CC") or "cc")
 
 
-def build(source: str, stem: str, cflags: tuple[str, ...] = CFLAGS) -> str:
-    """Path of the compiled ``source``, compiling it if this source has not been built yet;
-    RuntimeError with the reason when it cannot be."""
-    with open(source, "rb") as f:
-        src = f.read()
+def build(source: str | Sequence[str], stem: str, cflags: tuple[str, ...] = CFLAGS,
+          headers: Sequence[str] = ()) -> str:
+    """Path of the extension compiled from ``source`` (one C file, or several linked into one
+    library), compiling it if these sources and ``headers`` (the files they include, which
+    count in the cache key) have not been built yet; RuntimeError with the reason when it
+    cannot be."""
+    sources = (source,) if isinstance(source, str) else tuple(source)
+    texts = []
+    for name in (*sources, *headers):
+        with open(name, "rb") as f:
+            texts.append(f.read())
     cc = compiler()
     if cc is None:
         raise RuntimeError("no C compiler (set CC or install cc/gcc)")
@@ -43,7 +50,7 @@ def build(source: str, stem: str, cflags: tuple[str, ...] = CFLAGS) -> str:
     if not os.path.isfile(os.path.join(include, "Python.h")):
         raise RuntimeError(f"no Python headers in {include} (install python3-dev)")
     suffix = sysconfig.get_config_var("EXT_SUFFIX") or ".so"
-    key = b"\0".join([src, " ".join(cflags).encode(), cc.encode(), sys.version.encode(),
+    key = b"\0".join([*texts, " ".join(cflags).encode(), cc.encode(), sys.version.encode(),
                       include.encode()])
     digest = hashlib.sha256(key).hexdigest()[:16]
     path = os.path.join(cache_dir(), f"{stem}-{digest}{suffix}")
@@ -52,7 +59,7 @@ def build(source: str, stem: str, cflags: tuple[str, ...] = CFLAGS) -> str:
     fd, scratch = tempfile.mkstemp(prefix=f"{stem}-", suffix=suffix, dir=os.path.dirname(path))
     os.close(fd)
     try:
-        run = subprocess.run([cc, *cflags, f"-I{include}", "-o", scratch, source, "-lm"],
+        run = subprocess.run([cc, *cflags, f"-I{include}", "-o", scratch, *sources, "-lm"],
                              capture_output=True, text=True, timeout=120)
         if run.returncode != 0:
             raise RuntimeError(f"{cc} failed: {run.stderr.strip()[:500]}")

@@ -11,6 +11,7 @@ import collections
 import dataclasses
 import functools
 import math
+import os
 import random
 import warnings
 from typing import Any
@@ -733,3 +734,41 @@ def test_a_missing_compiled_loop_skips_locally_and_fails_in_ci(
     monkeypatch.setenv("CI", "true")
     with pytest.raises(pytest.fail.Exception, match="CI is set.*no C compiler|no C compiler.*CI"):
         require_compiled()
+
+
+def test_the_build_cache_key_covers_every_source_and_header(
+        monkeypatch: pytest.MonkeyPatch, tmp_path) -> None:  # noqa: ANN001
+    """The extension is rebuilt when any of its sources or the header they include changes
+    (and only then): native.build's key, and compiled.py passing all three files to it."""
+    from tests.compiled_helpers import require_compiled
+
+    require_compiled()
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    main, other, header = tmp_path / "a.c", tmp_path / "b.c", tmp_path / "b.h"
+    main.write_text('#include "b.h"\nint f(void) { return B; }\n')
+    other.write_text("int g(void) { return 2; }\n")
+    header.write_text("#define B 1\n")
+
+    def build() -> str:
+        return native.build((str(main), str(other)), "counterdrone-key-test",
+                            headers=(str(header),))
+
+    first = build()
+    assert build() == first
+    header.write_text("#define B 3\n")
+    second = build()
+    other.write_text("int g(void) { return 4; }\n")
+    third = build()
+    assert len({first, second, third}) == 3
+    header.write_text("#define B 1\n")
+    other.write_text("int g(void) { return 2; }\n")
+    assert build() == first
+
+    own = compiled._build()
+    for name in ("CORE_HEADERS", "CORE_SOURCES"):
+        original = getattr(compiled, name)[0]
+        copy = tmp_path / os.path.basename(original)
+        copy.write_text(open(original).read() + "\n/* changed */\n")
+        with monkeypatch.context() as m:
+            m.setattr(compiled, name, (str(copy),))
+            assert compiled._build() != own, name
