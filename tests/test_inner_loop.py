@@ -214,6 +214,34 @@ def test_compiled_position_loop_matches_the_reference_on_hard_cases() -> None:
         assert st["q_sp"] == q and st["thrust"] == thrust  # the inner loop's setpoint
 
 
+@needs_compiler
+def test_compiled_position_loop_matches_the_reference_at_the_vertical_integrator_limit() -> None:
+    """The vertical velocity integrator held at +-GRAVITY_M_S2 (its clamp; the random cases
+    above never reach it): a steady vertical speed error with an acceleration feed-forward
+    that keeps the thrust off its limits (where the integrator would stop), both ways."""
+    from autopilot_emulator.control import PositionController, thrust_to_attitude
+    from autopilot_emulator.params import Parameters
+    from sim_bridge.frames import GRAVITY_M_S2
+
+    nan = float("nan")
+    prm = Parameters()
+    ref = PositionController(prm, 0.02)
+    c = compiled.new_loop(0.004, 2, Autopilot(prm, inner_loop="compiled")._gains(),
+                          compiled.position_gains(ref))
+    for vz in (-5.0, 5.0):
+        ref.reset()
+        c.reset_position()
+        for i in range(150):
+            acc_z = -(ref.vel_int[2] + (0.0 - vz) * ref.vel_p[2])  # cancel P and I
+            pos, vel = (0.0, 0.0, -20.0), (0.0, 0.0, vz)
+            psp, vsp, asp = (nan, nan, nan), (0.0, 0.0, 0.0), (nan, nan, acc_z)
+            q, thrust = thrust_to_attitude(ref.update(pos, vel, psp, vsp, asp, None), 0.3)
+            got = c.position(*pos, *vel, *psp, *vsp, *asp, nan, 0.3, 0.0, False)
+            assert got == (*q, thrust), (vz, i)
+            assert c.state()["vel_int"] == tuple(ref.vel_int), (vz, i)
+        assert ref.vel_int[2] == math.copysign(GRAVITY_M_S2, -vz)
+
+
 def _offboard_mission(fast: bool) -> tuple[list[tuple[float, ...]], dict[str, int], Flight]:
     """Take-off, then OFFBOARD through every setpoint form (BODY_NED velocity with yaw rate,
     LOCAL_NED velocity with yaw, position with velocity and acceleration feed-forward, a
