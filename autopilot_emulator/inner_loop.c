@@ -1,12 +1,12 @@
-/* The autopilot's control cascade in C: position/velocity control, attitude P, body-rate
- * PID and quad-X mixer.
+/* The compiled inner loop's Python extension (autopilot_emulator._inner_loop): the Loop type
+ * that holds one autopilot's control state, the frames run in C, and the OFFBOARD tick.
  *
- * A line-for-line port of PositionController.update with thrust_to_attitude,
- * AttitudeController.update, RateController.update and QuadXMixer.mix (control.py, mixer.py),
- * with the same floating-point operations in the same order, so that both give the same commands to the last bit (tests/test_inner_loop.py flies
- * both). The Python classes stay the reference and the fallback where no C compiler or no
- * Python headers exist; autopilot_emulator/compiled.py builds and imports this file as the
- * extension module autopilot_emulator._inner_loop.
+ * The numerics (control cascade, mixer, sensors and estimator prediction) are in
+ * inner_loop_core.c, with no Python in them; this file binds them to Python, configured from
+ * the Python classes' own numbers (compiled.py), and ports the tick around them. Both backends
+ * give the same commands to the last bit (tests/test_inner_loop.py flies both); the Python
+ * classes stay the reference and the fallback where no C compiler or no Python headers exist;
+ * autopilot_emulator/compiled.py builds this file and inner_loop_core.c into the extension.
  *
  * Besides one step at a time (step_rate, step_attitude_rate), ``advance`` runs whole frames for
  * a set of vehicles: each vehicle's loop reads its FDM state through the bound getters, writes
@@ -19,7 +19,10 @@
  * airframe's health check, the estimate, Commander.update's OFFBOARD path and the position
  * loop, ported from airframe.py, commander.py and autopilot.py the same way) and declines,
  * changing nothing, wherever the Python tick would do anything else (a crash, a lost stream,
- * the land detector counting): the Python tick then runs.
+ * the land detector counting): the Python tick then runs. Its constants (the acceleration
+ * clamp, the type_mask bits, the land detector's thresholds, the yaw lead bound, the airframe's
+ * lat/lon -> NED and wow threshold) come from Python in configure_offboard; none is written
+ * here.
  *
  * Every frame also adds the battery current of its ESC commands to the loop's charge counter
  * (``configure_battery``, ``battery_drawn``): the same sum, in the same order, as
@@ -36,441 +39,27 @@
 #include <math.h>
 #include <string.h>
 
-typedef struct {
-    /* Gains, set from the parameters (configure). */
-    double rate_kp[3], rate_ki[3], rate_kd[3], rate_int_lim[3], rate_alpha, rate_dt;
-    double att_kp[3], att_yaw_w, att_rate_lim[3];
-    double mdl_f, mdl_a, mdl_a2, mdl_4f, mdl_inv2f;
-    /* Setpoints, written by the outer loop. */
-    double q_sp[4], thrust, yawspeed;
-    int landed;
-    int rates_direct; /* body rates set by the outer loop (SET_ATTITUDE_TARGET): no attitude */
-    /* State. */
-    double rates_sp[3];
-    double integral[3], accel[3], prev[3];
-    int has_prev;
-    int sat_pos[3], sat_neg[3];
-    double thrusts[4], torque[3];
-    double esc[4];
-    long faults;
-} InnerLoop;
-
-static void rate_reset(InnerLoop *s) {
-    for (int i = 0; i < 3; i++) {
-        s->integral[i] = 0.0;
-        s->accel[i] = 0.0;
-    }
-    s->has_prev = 0;
-}
-
-static double clampd(double v, double lim) {
-    return v > lim ? lim : (v < -lim ? -lim : v);
-}
-
-/* AttitudeController.update with quat_from_euler(phi, theta, psi) as the attitude. */
-static void attitude(InnerLoop *s, double phi, double theta, double psi) {
-    double cr = cos(0.5 * phi), sr = sin(0.5 * phi);
-    double cp = cos(0.5 * theta), sp = sin(0.5 * theta);
-    double cy = cos(0.5 * psi), sy = sin(0.5 * psi);
-    double w = cr * cp * cy + sr * sp * sy;
-    double x = sr * cp * cy - cr * sp * sy;
-    double y = cr * sp * cy + sr * cp * sy;
-    double z = cr * cp * sy - sr * sp * cy;
-    double dw = s->q_sp[0], dx = s->q_sp[1], dy = s->q_sp[2], dz = s->q_sp[3];
-    double ax = 2.0 * (w * y + x * z);
-    double ay = 2.0 * (y * z - w * x);
-    double az = w * w - x * x - y * y + z * z;
-    double bx = 2.0 * (dw * dy + dx * dz);
-    double by = 2.0 * (dy * dz - dw * dx);
-    double bz = dw * dw - dx * dx - dy * dy + dz * dz;
-    double dot = ax * bx + ay * by + az * bz;
-    double rw, rx, ry, rz;
-    if (dot < -1.0 + 1e-6) {
-        /* quat_from_two_vectors, opposite vectors: half turn about an orthogonal axis. */
-        double ux, uy, uz;
-        if (fabs(ax) > fabs(az)) {
-            ux = -ay; uy = ax; uz = 0.0;
-        } else {
-            ux = 0.0; uy = -az; uz = ay;
-        }
-        double n = sqrt(ux * ux + uy * uy + uz * uz);
-        rw = 0.0; rx = ux / n; ry = uy / n; rz = uz / n;
-    } else {
-        rw = 1.0 + dot;
-        rx = ay * bz - az * by;
-        ry = az * bx - ax * bz;
-        rz = ax * by - ay * bx;
-        double n = 1.0 / sqrt(rw * rw + rx * rx + ry * ry + rz * rz);
-        rw *= n; rx *= n; ry *= n; rz *= n;
-    }
-    if (fabs(rx) > 1.0 - 1e-5 || fabs(ry) > 1.0 - 1e-5) {
-        rw = dw; rx = dx; ry = dy; rz = dz;
-    } else {
-        double nw = rw * w - rx * x - ry * y - rz * z;
-        double nx = rw * x + rx * w + ry * z - rz * y;
-        double ny = rw * y - rx * z + ry * w + rz * x;
-        double nz = rw * z + rx * y - ry * x + rz * w;
-        rw = nw; rx = nx; ry = ny; rz = nz;
-    }
-    double mw = rw * dw + rx * dx + ry * dy + rz * dz;
-    double mz = rw * dz - rx * dy + ry * dx - rz * dw;
-    if (mw < 0.0) {
-        mw = -mw; mz = -mz;
-    }
-    mw = mw > 1.0 ? 1.0 : mw;
-    mz = mz > 1.0 ? 1.0 : (mz < -1.0 ? -1.0 : mz);
-    double yw = s->att_yaw_w;
-    double cw = cos(yw * acos(mw));
-    double sz = sin(yw * asin(mz));
-    double fw = rw * cw - rz * sz;
-    double fx = rx * cw + ry * sz;
-    double fy = ry * cw - rx * sz;
-    double fz = rz * cw + rw * sz;
-    double ew = w * fw + x * fx + y * fy + z * fz;
-    double ex = w * fx - x * fw - y * fz + z * fy;
-    double ey = w * fy + x * fz - y * fw - z * fx;
-    double ez = w * fz - x * fy + y * fx - z * fw;
-    if (ew < 0.0) {
-        ex = -ex; ey = -ey; ez = -ez;
-    }
-    double r0 = s->att_kp[0] * 2.0 * ex;
-    double r1 = s->att_kp[1] * 2.0 * ey;
-    double r2 = s->att_kp[2] * 2.0 * ez;
-    double ff = s->yawspeed;
-    if (ff != 0.0) {
-        r0 += 2.0 * (x * z - w * y) * ff;
-        r1 += 2.0 * (y * z + w * x) * ff;
-        r2 += az * ff;
-    }
-    s->rates_sp[0] = clampd(r0, s->att_rate_lim[0]);
-    s->rates_sp[1] = clampd(r1, s->att_rate_lim[1]);
-    s->rates_sp[2] = clampd(r2, s->att_rate_lim[2]);
-}
-
-/* RateController.update, integrating with the saturation flags of the last mix. */
-static void rate(InnerLoop *s, double p, double q, double r) {
-    double m[3] = {p, q, r};
-    if (s->has_prev) {
-        double a = s->rate_alpha;
-        double k = 1.0 / s->rate_dt;
-        for (int i = 0; i < 3; i++)
-            s->accel[i] += a * ((m[i] - s->prev[i]) * k - s->accel[i]);
-    }
-    for (int i = 0; i < 3; i++) s->prev[i] = m[i];
-    s->has_prev = 1;
-    double e[3];
-    for (int i = 0; i < 3; i++) {
-        e[i] = s->rates_sp[i] - m[i];
-        s->torque[i] = s->rate_kp[i] * e[i] + s->integral[i] - s->rate_kd[i] * s->accel[i];
-    }
-    if (s->landed) {
-        for (int i = 0; i < 3; i++) s->integral[i] = 0.0;
-        return;
-    }
-    for (int i = 0; i < 3; i++) {
-        if ((e[i] > 0.0 && s->sat_pos[i]) || (e[i] < 0.0 && s->sat_neg[i])) continue;
-        double k = e[i] * 0.14323945;
-        double f = 1.0 - k * k;
-        if (f > 0.0) {
-            double v = s->integral[i] + f * s->rate_ki[i] * e[i] * s->rate_dt;
-            double lim = s->rate_int_lim[i];
-            s->integral[i] = (-lim < v && v < lim) ? v : (v > 0.0 ? lim : -lim);
-        }
-    }
-}
-
-static double thrust_to_esc(const InnerLoop *s, double t) {
-    if (t <= 0.0) return 0.0;
-    if (t >= 1.0) return 1.0;
-    if (s->mdl_inv2f == 0.0) return t;
-    return (sqrt(s->mdl_a2 + s->mdl_4f * t) - s->mdl_a) * s->mdl_inv2f;
-}
-
-/* QuadXMixer.mix (motor factors: roll -1 1 1 -1, pitch 1 -1 1 -1, yaw 1 1 -1 -1). */
-static void mix(InnerLoop *s) {
-    double thrust = s->thrust, roll = s->torque[0], pitch = s->torque[1], yaw = s->torque[2];
-    if (!(thrust == thrust && roll == roll && pitch == pitch && yaw == yaw)) {
-        s->faults += 1;
-        for (int i = 0; i < 4; i++) {
-            s->thrusts[i] = 0.0;
-            s->esc[i] = 0.0;
-        }
-        return;
-    }
-    int sp[3] = {0, 0, 0}, sn[3] = {0, 0, 0};
-    double a = roll * -1.0 + pitch * 1.0;
-    double b = roll * 1.0 + pitch * 1.0;
-    double aa = a >= 0.0 ? a : -a;
-    double ab = b >= 0.0 ? b : -b;
-    double hi = aa > ab ? aa : ab;
-    int rp_sat = 0;
-    if (hi > 0.5) {
-        double k = 0.5 / hi;
-        a *= k; b *= k; aa *= k; ab *= k;
-        hi = 0.5;
-        thrust = 0.5;
-        rp_sat = 1;
-    } else if (thrust + hi > 1.0) {
-        thrust = 1.0 - hi;
-        rp_sat = 1;
-    } else if (thrust < hi) {
-        thrust = hi;
-    }
-    if (rp_sat) {
-        sp[0] = roll > 0.0; sp[1] = pitch > 0.0;
-        sn[0] = roll < 0.0; sn[1] = pitch < 0.0;
-    }
-    if (yaw > 0.0) {
-        double r1 = 1.0 - thrust - aa, r2 = thrust - ab;
-        double room = r2 < r1 ? r2 : r1;  /* Python's min(r1, r2) */
-        if (yaw > room) {
-            sp[2] = 1;
-            yaw = room > 0.0 ? room : 0.0;
-        }
-    } else if (yaw < 0.0) {
-        double r1 = thrust - aa, r2 = 1.0 - thrust - ab;
-        double room = r2 < r1 ? r2 : r1;  /* Python's min(r1, r2) */
-        if (-yaw > room) {
-            sn[2] = 1;
-            yaw = room > 0.0 ? -room : 0.0;
-        }
-    }
-    double mm[4] = {thrust + a + yaw, thrust - a + yaw, thrust + b - yaw, thrust - b - yaw};
-    for (int i = 0; i < 3; i++) {
-        s->sat_pos[i] = sp[i];
-        s->sat_neg[i] = sn[i];
-    }
-    for (int i = 0; i < 4; i++) s->thrusts[i] = mm[i];
-    if (s->mdl_inv2f == 0.0) {
-        for (int i = 0; i < 4; i++) s->esc[i] = thrust_to_esc(s, mm[i]);
-        return;
-    }
-    for (int i = 0; i < 4; i++) {
-        double u = mm[i] > 0.0 ? (sqrt(s->mdl_a2 + s->mdl_4f * mm[i]) - s->mdl_a) * s->mdl_inv2f
-                               : 0.0;
-        s->esc[i] = u < 1.0 ? u : 1.0;
-    }
-}
-
-/* -- the position loop (PositionController.update, thrust_to_attitude) ---------------- */
-
-#define GRAVITY 9.80665
-
-typedef struct {
-    double pos_p[3], vel_p[3], vel_i[3], vel_d[3];
-    double hover, thr_min, thr_max, thr_xy_marg, tilt_max, cos_tilt_max;
-    double vel_max_xy, vel_max_up, vel_max_dn, veld_alpha, dt;
-    double vel_int[3], vel_dot[3], prev_vel[3];
-    int has_prev;
-    double vel_sp[3], acc_sp[3], thr_sp[3];
-} PositionLoop;
-
-static void position_reset(PositionLoop *c) {
-    for (int i = 0; i < 3; i++) {
-        c->vel_int[i] = 0.0;
-        c->vel_dot[i] = 0.0;
-        c->vel_sp[i] = 0.0;
-        c->acc_sp[i] = 0.0;
-        c->thr_sp[i] = 0.0;
-    }
-    c->thr_sp[2] = -c->hover;
-    c->has_prev = 0;
-}
-
-/* Python's min(a, b) and max(a, b): the first argument unless the second compares past it. */
-static double pmin(double a, double b) { return b < a ? b : a; }
-static double pmax(double a, double b) { return b > a ? b : a; }
-
-static double add_if_not_nan(double setpoint, double addition) {
-    if (setpoint != setpoint) return addition;
-    if (addition != addition) return setpoint;
-    return setpoint + addition;
-}
-
-/* _constrain_xy: v + f limited to max_norm, keeping as much of v as fits. */
-static void constrain_xy(double vx, double vy, double fx, double fy, double max_norm,
-                         double *ox, double *oy) {
-    if (fx != fx || fy != fy) fx = fy = 0.0;
-    double sx = vx + fx, sy = vy + fy;
-    if (sqrt(sx * sx + sy * sy) <= max_norm) {
-        *ox = sx; *oy = sy;
-        return;
-    }
-    double vn = sqrt(vx * vx + vy * vy);
-    if (vn >= max_norm) {
-        *ox = vx / vn * max_norm; *oy = vy / vn * max_norm;
-        return;
-    }
-    double fn = sqrt(fx * fx + fy * fy);
-    if (fn < 1e-6) {
-        *ox = sx; *oy = sy;
-        return;
-    }
-    double ux = fx / fn, uy = fy / fn;
-    double b = vx * ux + vy * uy;
-    double c = vn * vn - max_norm * max_norm;
-    double t = -b + sqrt(b * b - c);
-    *ox = vx + ux * t; *oy = vy + uy * t;
-}
-
-static void limit_tilt(double *b, double max_angle) {
-    double dot = pmin(pmax(b[2], -1.0), 1.0);
-    double angle = acos(dot);
-    if (angle <= max_angle) return;
-    double rx = b[0], ry = b[1];
-    double n = sqrt(rx * rx + ry * ry);
-    if (n < 1e-7) {
-        rx = 1.0; ry = 0.0; n = 1.0;
-    }
-    double k = sin(max_angle) / n;
-    b[0] = rx * k;
-    b[1] = ry * k;
-    b[2] = cos(max_angle);
-}
-
-/* PositionController.update; tilt_max NaN for None. The thrust vector lands in thr_sp. */
-static void position(PositionLoop *c, const double *pos, const double *vel,
-                     const double *pos_sp, const double *vel_sp, const double *acc_sp,
-                     double tilt_max) {
-    double dt = c->dt;
-    double vx = vel[0], vy = vel[1], vz = vel[2];
-    double *vd = c->vel_dot;
-    if (c->has_prev) {
-        double a = c->veld_alpha;
-        double k = 1.0 / dt;
-        vd[0] += a * ((vx - c->prev_vel[0]) * k - vd[0]);
-        vd[1] += a * ((vy - c->prev_vel[1]) * k - vd[1]);
-        vd[2] += a * ((vz - c->prev_vel[2]) * k - vd[2]);
-    }
-    for (int i = 0; i < 3; i++) c->prev_vel[i] = vel[i];
-    c->has_prev = 1;
-
-    double px = (pos_sp[0] - pos[0]) * c->pos_p[0];
-    double py = (pos_sp[1] - pos[1]) * c->pos_p[1];
-    double pz = (pos_sp[2] - pos[2]) * c->pos_p[2];
-    double sx = add_if_not_nan(vel_sp[0], px);
-    double sy = add_if_not_nan(vel_sp[1], py);
-    double sz = add_if_not_nan(vel_sp[2], pz);
-    px = px != px ? 0.0 : px;
-    py = py != py ? 0.0 : py;
-    double vmax = c->vel_max_xy;
-    if (sx * sx + sy * sy > vmax * vmax) constrain_xy(px, py, sx - px, sy - py, vmax, &sx, &sy);
-    if (sz == sz) sz = sz < -c->vel_max_up ? -c->vel_max_up : pmin(sz, c->vel_max_dn);
-    c->vel_sp[0] = sx; c->vel_sp[1] = sy; c->vel_sp[2] = sz;
-
-    const double *vp = c->vel_p, *vi = c->vel_i, *vdg = c->vel_d;
-    double *vint = c->vel_int;
-    double ex = sx - vx, ey = sy - vy, ez = sz - vz;
-    double ax = add_if_not_nan(acc_sp[0], ex * vp[0] + vint[0] - vd[0] * vdg[0]);
-    double ay = add_if_not_nan(acc_sp[1], ey * vp[1] + vint[1] - vd[1] * vdg[1]);
-    double az = add_if_not_nan(acc_sp[2], ez * vp[2] + vint[2] - vd[2] * vdg[2]);
-    ax = ax != ax ? 0.0 : ax;
-    ay = ay != ay ? 0.0 : ay;
-    az = az != az ? 0.0 : az;
-    c->acc_sp[0] = ax; c->acc_sp[1] = ay; c->acc_sp[2] = az;
-
-    double hover = c->hover;
-    double n = sqrt(ax * ax + ay * ay + GRAVITY * GRAVITY);
-    double b[3] = {-ax / n, -ay / n, GRAVITY / n};
-    if (tilt_max == tilt_max)
-        limit_tilt(b, tilt_max);
-    else if (b[2] < c->cos_tilt_max)
-        limit_tilt(b, c->tilt_max);
-    double collective = (az * (hover / GRAVITY) - hover) / b[2];
-    collective = pmin(collective, -c->thr_min);
-    double tx = b[0] * collective, ty = b[1] * collective, tz = b[2] * collective;
-
-    if ((tz >= -c->thr_min && ez >= 0.0) || (tz <= -c->thr_max && ez <= 0.0)) ez = 0.0;
-    double thr_xy = sqrt(tx * tx + ty * ty);
-    double tmax2 = c->thr_max * c->thr_max;
-    double alloc_xy = pmin(thr_xy, c->thr_xy_marg);
-    tz = pmax(tz, -sqrt(tmax2 - alloc_xy * alloc_xy));
-    double max_xy = sqrt(pmax(tmax2 - tz * tz, 0.0));
-    if (thr_xy > max_xy) {
-        double k = max_xy / thr_xy;
-        tx *= k;
-        ty *= k;
-    }
-    double kprod = GRAVITY / hover;
-    double ax_prod = tx * kprod, ay_prod = ty * kprod;
-    if (ax * ax + ay * ay > ax_prod * ax_prod + ay_prod * ay_prod) {
-        double arw = 2.0 / vp[0];
-        ex -= arw * (ax - ax_prod);
-        ey -= arw * (ay - ay_prod);
-    }
-    if (ex == ex) vint[0] += ex * vi[0] * dt;
-    if (ey == ey) vint[1] += ey * vi[1] * dt;
-    if (ez == ez) {
-        double v = vint[2] + ez * vi[2] * dt;
-        vint[2] = v > GRAVITY ? GRAVITY : pmax(v, -GRAVITY);
-    }
-    c->thr_sp[0] = tx; c->thr_sp[1] = ty; c->thr_sp[2] = tz;
-}
-
-/* quat_from_dcm_columns (frames.py). */
-static void quat_from_dcm_columns(const double *bx, const double *by, const double *bz,
-                                  double *q) {
-    double r00 = bx[0], r10 = bx[1], r20 = bx[2];
-    double r01 = by[0], r11 = by[1], r21 = by[2];
-    double r02 = bz[0], r12 = bz[1], r22 = bz[2];
-    double tr = r00 + r11 + r22;
-    double s;
-    if (tr > 0.0) {
-        s = 2.0 * sqrt(tr + 1.0);
-        q[0] = 0.25 * s; q[1] = (r21 - r12) / s; q[2] = (r02 - r20) / s; q[3] = (r10 - r01) / s;
-    } else if (r00 > r11 && r00 > r22) {
-        s = 2.0 * sqrt(1.0 + r00 - r11 - r22);
-        q[0] = (r21 - r12) / s; q[1] = 0.25 * s; q[2] = (r01 + r10) / s; q[3] = (r02 + r20) / s;
-    } else if (r11 > r22) {
-        s = 2.0 * sqrt(1.0 + r11 - r00 - r22);
-        q[0] = (r02 - r20) / s; q[1] = (r01 + r10) / s; q[2] = 0.25 * s; q[3] = (r12 + r21) / s;
-    } else {
-        s = 2.0 * sqrt(1.0 + r22 - r00 - r11);
-        q[0] = (r10 - r01) / s; q[1] = (r02 + r20) / s; q[2] = (r12 + r21) / s; q[3] = 0.25 * s;
-    }
-}
-
-/* thrust_to_attitude: attitude quaternion q and collective thrust (returned) of thr at yaw. */
-static double thrust_to_attitude(const double *thr, double yaw, double *q) {
-    double bz[3] = {-thr[0], -thr[1], -thr[2]};
-    double n = sqrt(bz[0] * bz[0] + bz[1] * bz[1] + bz[2] * bz[2]);
-    if (n < 1e-7) {
-        bz[0] = 0.0; bz[1] = 0.0; bz[2] = 1.0; n = 1.0;
-    }
-    bz[0] /= n;
-    bz[1] /= n;
-    bz[2] /= n;
-    double yc0 = -sin(yaw), yc1 = cos(yaw);
-    double bx[3] = {yc1 * bz[2], -yc0 * bz[2], yc0 * bz[1] - yc1 * bz[0]};
-    if (bz[2] < 0.0) {
-        bx[0] = -bx[0]; bx[1] = -bx[1]; bx[2] = -bx[2];
-    }
-    if (fabs(bz[2]) < 1e-6) {
-        bx[0] = 0.0; bx[1] = 0.0; bx[2] = 1.0;
-    }
-    double m = sqrt(bx[0] * bx[0] + bx[1] * bx[1] + bx[2] * bx[2]);
-    bx[0] /= m;
-    bx[1] /= m;
-    bx[2] /= m;
-    double by[3] = {bz[1] * bx[2] - bz[2] * bx[1], bz[2] * bx[0] - bz[0] * bx[2],
-                    bz[0] * bx[1] - bz[1] * bx[0]};
-    quat_from_dcm_columns(bx, by, bz, q);
-    return sqrt(thr[0] * thr[0] + thr[1] * thr[1] + thr[2] * thr[2]);
-}
+#include "inner_loop_core.h"
 
 /* -- the Python type ------------------------------------------------------------------- */
 
 #define N_GET 13 /* p, q, r, phi, theta, psi, lat, lon, hagl, vn, ve, vd, wow */
 #define N_SET 4
+#define NAV_CONSTS 34 /* nav_begin: SensorSuite.compiled_consts + NavigationEstimator's */
+#define NAV_STATE 44
 
 /* The commander's OFFBOARD tick (Commander.update in OFFBOARD, armed and airborne, with the
  * airframe's health check and the estimate before it), for Loop.offboard_tick. */
 typedef struct {
-    /* FDM units and the airframe's constants (F450Airframe). */
-    double ft_to_m, lat0, lon0, k_north, k_east, crash_speed, flip_cos;
+    /* FDM units and the airframe's constants (F450Airframe.compiled_consts). */
+    double ft_to_m, lat0, lon0, k_north, k_east, crash_speed, flip_cos, wow_contact;
     /* Parameters. */
-    double of_loss_t, xy_vel_max, z_vel_max_up, z_vel_max_dn, yawrate_max, yaw_lim;
+    double of_loss_t, xy_vel_max, z_vel_max_up, z_vel_max_dn, yawrate_max;
     double lnd_z_vel_max, lnd_xy_vel_max, thr_hover, thr_min, dt;
+    /* The commander's constants (compiled.offboard_rules). */
+    double max_accel, yaw_lim, lnd_low_thr_frac, lnd_descend_vel, lnd_descend_below;
+    /* The type_mask bits of x y z vx vy vz afx afy afz yaw yaw_rate (compiled.TYPE_MASK_BITS). */
+    long ign[11];
     int configured;
     /* The OFFBOARD setpoint (PositionTarget). */
     int has_sp, frame_body;
@@ -484,155 +73,6 @@ typedef struct {
     long ticks;
     double bat_limit; /* charge counter value from which the tick is left to Python */
 } Offboard;
-
-
-/* A vehicle on sensors (sim_bridge.sensors.SensorSuite and the prediction half of
- * autopilot_emulator.estimator.NavigationEstimator.step, written out in the same order):
- * the compiled tick samples the sensors and integrates the nominal state on the ticks with no
- * GPS sample and no fusion due; every other tick is left to Python. */
-#define NAV_MAXH 64
-#define NAV_NOISE 20
-#define NAV_CONSTS 32
-#define NAV_STATE 44
-typedef struct {
-    /* SensorSuite constants */
-    double tick_s, acc_sig, gyr_sig, ab[3], gb[3], a_gps, q_gps, a_baro, q_baro;
-    double wh, wv, bw, bn, mn, field[3];
-    long baro_div, mag_div, gps_div;
-    int th_max;
-    /* NavigationEstimator constants */
-    double q_yaw, q_gb, g_dt, noaid, two_pi;
-    long fuse_every;
-    int eh_max;
-    /* SensorSuite state */
-    long sticks;
-    int has_prev;
-    double prev[3], ge[3], be;
-    double th[NAV_MAXH][6];
-    int th_n;
-    Py_ssize_t nk;
-    double dvb[3], gyr[3];
-    int baro_now, mag_now;
-    double baro_alt, mag[3];
-    long n_baro, n_mag;
-    /* NavigationEstimator state */
-    double pos[3], vel[3], bias[3], yaw, gbz, py[3];
-    double eh[NAV_MAXH][6];
-    int eh_n;
-    double baro_sum;
-    long baro_n;
-    long eticks, since;
-    double last_gps_f, last_hgt_f;
-    double yaw_err; /* estimated minus true heading of the last tick */
-} Nav;
-
-static void nav_push(double (*rows)[6], int *n, int max, const double *row) {
-    if (*n == max) {
-        memmove(rows[0], rows[1], sizeof(double) * 6 * (size_t)(max - 1));
-        *n = max - 1;
-    }
-    memcpy(rows[*n], row, sizeof(double) * 6);
-    *n += 1;
-}
-
-/* One tick of SensorSuite.sample and NavigationEstimator.step into nv (a copy): 0 where the
- * tick is left to Python (a GPS sample, a fusion due, the noise block used up, an estimate
- * about to lose its validity). */
-static int nav_tick(Nav *nv, const double *noise, Py_ssize_t noise_len, double now,
-                    const double *tpos, const double *tvel, double roll, double pitch,
-                    double yaw_t, double p, double q, double r) {
-    if (nv->sticks % nv->gps_div == 0) return 0;
-    if (nv->since + 1 >= nv->fuse_every) return 0;
-    if (nv->nk + NAV_NOISE > noise_len) return 0;
-    if (!(now - nv->last_gps_f <= nv->noaid) || !(now - nv->last_hgt_f <= nv->noaid)) return 0;
-    const double *w = noise + nv->nk;
-    nv->nk += NAV_NOISE;
-    long tick = nv->sticks;
-    nv->sticks = tick + 1;
-    double dt = nv->tick_s;
-    double cr = cos(roll), sr = sin(roll), cp = cos(pitch), sp = sin(pitch);
-    double cy = cos(yaw_t), sy = sin(yaw_t);
-    double r00 = cp * cy, r01 = sr * sp * cy - cr * sy, r02 = cr * sp * cy + sr * sy;
-    double r10 = cp * sy, r11 = sr * sp * sy + cr * cy, r12 = cr * sp * sy - sr * cy;
-    double r20 = -sp, r21 = sr * cp, r22 = cr * cp;
-    double fn, fe, fd;
-    if (!nv->has_prev) {
-        fn = 0.0;
-        fe = 0.0;
-        fd = -9.80665 * dt;
-    } else {
-        fn = tvel[0] - nv->prev[0];
-        fe = tvel[1] - nv->prev[1];
-        fd = tvel[2] - nv->prev[2] - 9.80665 * dt;
-    }
-    nv->has_prev = 1;
-    for (int i = 0; i < 3; i++) nv->prev[i] = tvel[i];
-    double sa = nv->acc_sig * dt;
-    nv->dvb[0] = r00 * fn + r10 * fe + r20 * fd + nv->ab[0] * dt + sa * w[0];
-    nv->dvb[1] = r01 * fn + r11 * fe + r21 * fd + nv->ab[1] * dt + sa * w[1];
-    nv->dvb[2] = r02 * fn + r12 * fe + r22 * fd + nv->ab[2] * dt + sa * w[2];
-    double sg = nv->gyr_sig;
-    nv->gyr[0] = p + nv->gb[0] + sg * w[3];
-    nv->gyr[1] = q + nv->gb[1] + sg * w[4];
-    nv->gyr[2] = r + nv->gb[2] + sg * w[5];
-    nv->ge[0] = nv->a_gps * nv->ge[0] + nv->q_gps * nv->wh * w[12];
-    nv->ge[1] = nv->a_gps * nv->ge[1] + nv->q_gps * nv->wh * w[13];
-    nv->ge[2] = nv->a_gps * nv->ge[2] + nv->q_gps * nv->wv * w[14];
-    nv->be = nv->a_baro * nv->be + nv->q_baro * nv->bw * w[15];
-    double row[6] = {tpos[0], tpos[1], tpos[2], tvel[0], tvel[1], tvel[2]};
-    nav_push(nv->th, &nv->th_n, nv->th_max, row);
-    nv->baro_now = tick % nv->baro_div == 0;
-    if (nv->baro_now) {
-        nv->baro_alt = -tpos[2] + nv->be + nv->bn * w[16];
-        nv->n_baro += 1;
-    }
-    nv->mag_now = tick % nv->mag_div == 0;
-    if (nv->mag_now) {
-        double bn = nv->field[0], be = nv->field[1], bd = nv->field[2], sm = nv->mn;
-        nv->mag[0] = r00 * bn + r10 * be + r20 * bd + sm * w[17];
-        nv->mag[1] = r01 * bn + r11 * be + r21 * bd + sm * w[18];
-        nv->mag[2] = r02 * bn + r12 * be + r22 * bd + sm * w[19];
-        nv->n_mag += 1;
-    }
-    /* NavigationEstimator.step, no GPS this tick. */
-    double yaw = nv->yaw + (nv->gyr[1] * sr + (nv->gyr[2] - nv->gbz) * cr) / cp * dt;
-    if (yaw > M_PI)
-        yaw -= nv->two_pi;
-    else if (yaw < -M_PI)
-        yaw += nv->two_pi;
-    nv->yaw = yaw;
-    double p01 = nv->py[1], p11 = nv->py[2];
-    nv->py[0] += -2.0 * dt * p01 + dt * dt * p11 + nv->q_yaw;
-    nv->py[1] = p01 - dt * p11;
-    nv->py[2] = p11 + nv->q_gb;
-    cy = cos(yaw);
-    sy = sin(yaw);
-    double dx = nv->dvb[0], dy = nv->dvb[1], dz = nv->dvb[2];
-    dx -= nv->bias[0] * dt;
-    dy -= nv->bias[1] * dt;
-    dz -= nv->bias[2] * dt;
-    double spcy = sp * cy, spsy = sp * sy;
-    double dvn = cp * cy * dx + (sr * spcy - cr * sy) * dy + (cr * spcy + sr * sy) * dz;
-    double dve = cp * sy * dx + (sr * spsy + cr * cy) * dy + (cr * spsy - sr * cy) * dz;
-    double dvd = -sp * dx + sr * cp * dy + cr * cp * dz + nv->g_dt;
-    double half_dt = 0.5 * dt;
-    double *ps = nv->pos, *vs = nv->vel;
-    double p0 = ps[0] + (vs[0] + vs[0] + dvn) * half_dt;
-    double p1 = ps[1] + (vs[1] + vs[1] + dve) * half_dt;
-    double p2 = ps[2] + (vs[2] + vs[2] + dvd) * half_dt;
-    double v0 = vs[0] + dvn, v1 = vs[1] + dve, v2 = vs[2] + dvd;
-    ps[0] = p0; ps[1] = p1; ps[2] = p2;
-    vs[0] = v0; vs[1] = v1; vs[2] = v2;
-    double erow[6] = {p0, p1, p2, v0, v1, v2};
-    nav_push(nv->eh, &nv->eh_n, nv->eh_max, erow);
-    if (nv->baro_now) {
-        nv->baro_sum += nv->baro_alt;
-        nv->baro_n += 1;
-    }
-    nv->eticks += 1;
-    nv->since += 1;
-    return 1;
-}
 
 typedef struct {
     PyObject_HEAD
@@ -756,8 +196,8 @@ static int tuple_doubles(PyObject *args, Py_ssize_t n, double *out, const char *
 }
 
 static PyObject *loop_configure(LoopObject *self, PyObject *args) {
-    double v[25];
-    if (tuple_doubles(args, 25, v, "configure") < 0) return NULL;
+    double v[30];
+    if (tuple_doubles(args, 30, v, "configure") < 0) return NULL;
     InnerLoop *s = &self->s;
     for (int i = 0; i < 3; i++) {
         s->rate_kp[i] = v[i];
@@ -774,6 +214,11 @@ static PyObject *loop_configure(LoopObject *self, PyObject *args) {
     s->mdl_a2 = v[22];
     s->mdl_4f = v[23];
     s->mdl_inv2f = v[24];
+    s->rate_i_fade = v[25];
+    s->mix_r0 = v[26];
+    s->mix_p0 = v[27];
+    s->mix_r2 = v[28];
+    s->mix_p2 = v[29];
     Py_RETURN_NONE;
 }
 
@@ -830,8 +275,8 @@ static PyObject *loop_set_mode(LoopObject *self, PyObject *args) {
 }
 
 static PyObject *loop_configure_position(LoopObject *self, PyObject *args) {
-    double v[23];
-    if (tuple_doubles(args, 23, v, "configure_position") < 0) return NULL;
+    double v[24];
+    if (tuple_doubles(args, 24, v, "configure_position") < 0) return NULL;
     PositionLoop *c = &self->pc;
     if (!(v[22] > 0.0)) {
         PyErr_SetString(PyExc_ValueError, "position-loop dt must be > 0");
@@ -854,6 +299,7 @@ static PyObject *loop_configure_position(LoopObject *self, PyObject *args) {
     c->vel_max_dn = v[20];
     c->veld_alpha = v[21];
     c->dt = v[22];
+    c->gravity = v[23];
     Py_RETURN_NONE;
 }
 
@@ -891,28 +337,20 @@ static PyObject *loop_position(LoopObject *self, PyObject *const *args, Py_ssize
     return Py_BuildValue("(ddddd)", s->q_sp[0], s->q_sp[1], s->q_sp[2], s->q_sp[3], s->thrust);
 }
 
-/* Python's float a % b. */
-static double py_mod(double a, double b) {
-    double m = fmod(a, b);
-    if (m != 0.0) {
-        if ((b < 0.0) != (m < 0.0)) m += b;
-    } else {
-        m = copysign(0.0, b);
-    }
-    return m;
-}
-
-/* frames.wrap_pi. */
-static double wrap_pi(double a) { return py_mod(a + M_PI, 2.0 * M_PI) - M_PI; }
-
 static PyObject *loop_configure_offboard(LoopObject *self, PyObject *args) {
     Offboard *o = &self->ob;
-    if (!PyArg_ParseTuple(args, "(ddddddd)(ddddddddddd)", &o->ft_to_m, &o->lat0, &o->lon0,
-                          &o->k_north, &o->k_east, &o->crash_speed, &o->flip_cos, &o->of_loss_t,
-                          &o->xy_vel_max, &o->z_vel_max_up, &o->z_vel_max_dn, &o->yawrate_max,
-                          &o->yaw_lim, &o->lnd_z_vel_max, &o->lnd_xy_vel_max, &o->thr_hover,
-                          &o->thr_min, &o->dt))
+    long *b = o->ign;
+    if (!PyArg_ParseTuple(args, "(dddddddd)(dddddddddd)(ddddd)(lllllllllll)", &o->ft_to_m,
+                          &o->lat0, &o->lon0, &o->k_north, &o->k_east, &o->crash_speed,
+                          &o->flip_cos, &o->wow_contact, &o->of_loss_t, &o->xy_vel_max,
+                          &o->z_vel_max_up, &o->z_vel_max_dn, &o->yawrate_max,
+                          &o->lnd_z_vel_max, &o->lnd_xy_vel_max, &o->thr_hover, &o->thr_min,
+                          &o->dt, &o->max_accel, &o->yaw_lim, &o->lnd_low_thr_frac,
+                          &o->lnd_descend_vel, &o->lnd_descend_below, &b[0], &b[1], &b[2],
+                          &b[3], &b[4], &b[5], &b[6], &b[7], &b[8], &b[9], &b[10])) {
+        o->configured = 0;
         return NULL;
+    }
     o->configured = 1;
     Py_RETURN_NONE;
 }
@@ -950,7 +388,7 @@ static int fast_prepare(LoopObject *self, double now, Prepared *pre) {
     /* F450Airframe._health */
     double total = phi + theta + psi + p + q + r + lat + lon + hagl + fvn + fve + fvd;
     if (!isfinite(total)) return 0;
-    int on_ground = v[12] > 0.5;
+    int on_ground = v[12] > o->wow_contact;
     double speed = o->ft_to_m * sqrt(fvn * fvn + fve * fve + fvd * fvd);
     if (on_ground && !o->was_on_ground) {
         double impact = pmax(speed, o->air_speed);
@@ -993,13 +431,15 @@ static int fast_prepare(LoopObject *self, double now, Prepared *pre) {
     if (self->bat_drawn >= o->bat_limit) return 0;
     /* Commander._offboard_setpoint. */
     long m = o->mask;
+    const long *ign = o->ign;
     const double *sp = o->sp;
     double nan = NAN;
     double *ps = pre->ps, *vs = pre->vs, *as = pre->as;
-    ps[0] = m & 0x1 ? nan : sp[0]; ps[1] = m & 0x2 ? nan : sp[1]; ps[2] = m & 0x4 ? nan : sp[2];
-    vs[0] = m & 0x8 ? nan : sp[3]; vs[1] = m & 0x10 ? nan : sp[4]; vs[2] = m & 0x20 ? nan : sp[5];
-    as[0] = m & 0x40 ? nan : sp[6]; as[1] = m & 0x80 ? nan : sp[7];
-    as[2] = m & 0x100 ? nan : sp[8];
+    for (int i = 0; i < 3; i++) {
+        ps[i] = m & ign[i] ? nan : sp[i];
+        vs[i] = m & ign[3 + i] ? nan : sp[3 + i];
+        as[i] = m & ign[6 + i] ? nan : sp[6 + i];
+    }
     if (o->frame_body) {
         ps[0] = ps[1] = ps[2] = nan;
         double c = cos(yaw), s = sin(yaw);
@@ -1015,14 +455,15 @@ static int fast_prepare(LoopObject *self, double now, Prepared *pre) {
         vs[1] = vs[1] / vh * vmax;
     }
     if (vs[2] == vs[2]) vs[2] = pmin(pmax(vs[2], -o->z_vel_max_up), o->z_vel_max_dn);
+    double amax = o->max_accel;
     for (int i = 0; i < 3; i++)
-        if (as[i] == as[i]) as[i] = pmin(pmax(as[i], -20.0), 20.0); /* MAX_ACCEL_M_S2 */
+        if (as[i] == as[i]) as[i] = pmin(pmax(as[i], -amax), amax);
     double yaw_sp = o->yaw_sp, yawspeed = 0.0;
-    if (!(m & 0x400)) yaw_sp = wrap_pi(sp[9]);
-    if (!(m & 0x800)) {
+    if (!(m & ign[9])) yaw_sp = wrap_pi(sp[9]);
+    if (!(m & ign[10])) {
         double ymax = o->yawrate_max;
         yawspeed = pmin(pmax(sp[10], -ymax), ymax);
-        if (m & 0x400) { /* Commander._integrate_yaw */
+        if (m & ign[9]) { /* Commander._integrate_yaw */
             double y = wrap_pi(yaw_sp + yawspeed * o->dt);
             double err = wrap_pi(y - yaw);
             if (fabs(err) > o->yaw_lim) y = wrap_pi(yaw + copysign(o->yaw_lim, err));
@@ -1030,8 +471,9 @@ static int fast_prepare(LoopObject *self, double now, Prepared *pre) {
         }
     }
     /* Commander._land_detector, airborne: still counting nothing. */
-    double low_thrust = o->thr_min + (o->thr_hover - o->thr_min) * 0.3;
-    int descend = (vs[2] == vs[2] && vs[2] > 0.1) || (ps[2] == ps[2] && ps[2] > pos[2] + 0.3);
+    double low_thrust = o->thr_min + (o->thr_hover - o->thr_min) * o->lnd_low_thr_frac;
+    int descend = (vs[2] == vs[2] && vs[2] > o->lnd_descend_vel) ||
+                  (ps[2] == ps[2] && ps[2] > pos[2] + o->lnd_descend_below);
     int ground_contact = fabs(vel[2]) < o->lnd_z_vel_max &&
                          sqrt(vel[0] * vel[0] + vel[1] * vel[1]) < o->lnd_xy_vel_max && descend;
     if (ground_contact && o->thrust_sp <= low_thrust) return 0;
@@ -1132,7 +574,6 @@ static PyObject *loop_offboard_tick(LoopObject *self, PyObject *const *args, Py_
     Py_RETURN_TRUE;
 }
 
-
 static PyObject *dtuple(const double *v, int n);
 
 static int seq_doubles(PyObject *seq, Py_ssize_t n, double *out, const char *what) {
@@ -1196,6 +637,8 @@ static PyObject *loop_nav_begin(LoopObject *self, PyObject *args) {
     for (int i = 0; i < 3; i++) nv->field[i] = c[k++];
     nv->baro_div = (long)c[k++]; nv->mag_div = (long)c[k++]; nv->gps_div = (long)c[k++];
     nv->th_max = (int)c[k++];
+    nv->gravity = c[k++];
+    long noise_per_tick = (long)c[k++];
     nv->q_yaw = c[k++]; nv->q_gb = c[k++]; nv->g_dt = c[k++]; nv->noaid = c[k++];
     nv->two_pi = c[k++];
     nv->fuse_every = (long)c[k++];
@@ -1203,6 +646,11 @@ static PyObject *loop_nav_begin(LoopObject *self, PyObject *args) {
     if (nv->th_max < 1 || nv->th_max > NAV_MAXH || nv->eh_max < 1 || nv->eh_max > NAV_MAXH ||
         nv->baro_div < 1 || nv->mag_div < 1 || nv->gps_div < 1 || nv->fuse_every < 1) {
         PyErr_SetString(PyExc_ValueError, "nav_begin: history lengths or divisors out of range");
+        return NULL;
+    }
+    if (noise_per_tick != NAV_NOISE) {
+        PyErr_Format(PyExc_ValueError, "nav_begin: %ld noise draws per tick, nav_tick reads %d",
+                     noise_per_tick, NAV_NOISE);
         return NULL;
     }
     k = 0;
@@ -1432,7 +880,7 @@ static int loop_set_bat_limit(LoopObject *self, PyObject *value, void *closure) 
 static PyMethodDef loop_methods[] = {
     {"configure", (PyCFunction)loop_configure, METH_VARARGS,
      "configure(gains): rate kp[3] ki[3] kd[3] int_lim[3] alpha, attitude kp[3] yaw_w "
-     "rate_lim[3], thrust model f a a2 4f inv2f (25 floats)"},
+     "rate_lim[3], thrust model f a a2 4f inv2f, rate_i_fade, mixer r0 p0 r2 p2 (30 floats)"},
     {"set_setpoint", (PyCFunction)(void (*)(void))loop_set_setpoint, METH_FASTCALL,
      "set_setpoint(qw, qx, qy, qz, thrust, yawspeed, landed) from the outer loop"},
     {"set_rates", (PyCFunction)(void (*)(void))loop_set_rates, METH_FASTCALL,
@@ -1446,11 +894,13 @@ static PyMethodDef loop_methods[] = {
     {"configure_position", (PyCFunction)loop_configure_position, METH_VARARGS,
      "configure_position(gains): pos_p[3] vel_p[3] vel_i[3] vel_d[3] hover thr_min thr_max "
      "thr_xy_marg tilt_max cos_tilt_max vel_max_xy vel_max_up vel_max_dn veld_alpha dt "
-     "(23 floats)"},
+     "gravity (24 floats)"},
     {"configure_offboard", (PyCFunction)loop_configure_offboard, METH_VARARGS,
-     "configure_offboard((ft_to_m, lat0, lon0, k_north, k_east, crash_speed, flip_cos), "
-     "(of_loss_t, xy_vel_max, z_vel_max_up, z_vel_max_dn, yawrate_max, yaw_lim, "
-     "lnd_z_vel_max, lnd_xy_vel_max, thr_hover, thr_min, dt))"},
+     "configure_offboard((ft_to_m, lat0, lon0, k_north, k_east, crash_speed, flip_cos, "
+     "wow_contact), (of_loss_t, xy_vel_max, z_vel_max_up, z_vel_max_dn, yawrate_max, "
+     "lnd_z_vel_max, lnd_xy_vel_max, thr_hover, thr_min, dt), (max_accel, yaw_lim, "
+     "lnd_low_thr_frac, lnd_descend_vel, lnd_descend_below), type_mask bits of (x, y, z, vx, "
+     "vy, vz, afx, afy, afz, yaw, yaw_rate))"},
     {"set_offboard", (PyCFunction)loop_set_offboard, METH_VARARGS,
      "set_offboard(type_mask, body_frame, (x, y, z, vx, vy, vz, afx, afy, afz, yaw, "
      "yaw_rate)): the OFFBOARD setpoint offboard_tick flies"},
