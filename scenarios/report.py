@@ -16,6 +16,10 @@ folders (every run folder inside). Per run, PNG figures (matplotlib, Agg):
   annealing point (Figure VI-11);
 - ``evaluations.png``: the greedy evaluations' success rate and mean return against steps.
 
+For each scenario with two or more runs, ``compare-SCENARIO.png``: the runs side by side (greedy
+success rate and the 100-episode mean training return against the step), e.g. the fp32 and
+bf16 learners on one seed.
+
 Tables (markdown ``tables.md`` and JSON ``report.json``): per scenario (and sweep variant), over
 the seeds: training success (share of successful training episodes, Table VI-4), the last
 greedy evaluation of ``evaluations.csv``, and the sweep's test where there is one (Tables IV-3,
@@ -277,6 +281,55 @@ def run_figures(run: Run, out: Path) -> list[Path]:
     return paths
 
 
+def run_label(run: Run) -> str:
+    """A run's name and what tells it from its siblings: its learner precision where set."""
+    precision = (run.config.get("dqn") or {}).get("precision")
+    return f"{run.name} ({precision})" if precision else run.name
+
+
+def episode_return_curve(run: Run, window: int = MEAN_WINDOW) -> tuple[np.ndarray, np.ndarray]:
+    """(training step at each episode's end, the mean return of the last ``window``
+    episodes)."""
+    steps = np.array([int(m["step"]) for m in run.metrics], dtype=np.int64)
+    returns = np.array([float(m["return"]) for m in run.metrics])
+    return steps, moving_mean(returns, window)
+
+
+def comparison_figures(runs: list[Run], out: Path) -> list[Path]:
+    """For each scenario with two or more runs (seeds, learner paths, sweep variants), one
+    figure with the runs side by side: greedy success rate and the training episodes'
+    100-episode mean return, against the training step."""
+    groups: dict[str, list[Run]] = defaultdict(list)
+    for r in runs:
+        groups[r.scenario].append(r)
+    paths = []
+    for scenario, group in sorted(groups.items()):
+        if len(group) < 2:
+            continue
+        import matplotlib.pyplot as plt
+
+        fig, (top, bottom) = plt.subplots(2, 1, figsize=(8, 7), sharex=True)
+        top.set_title(f"{scenario}: {len(group)} runs side by side")
+        for r in group:
+            label = run_label(r)
+            if r.evaluations:
+                top.plot([int(e["step"]) for e in r.evaluations],
+                         [float(e["success_rate"]) for e in r.evaluations], "o-", label=label)
+            steps, mean = episode_return_curve(r)
+            bottom.plot(steps, mean, lw=1.2, label=label)
+        top.set_ylabel("greedy success rate")
+        top.set_ylim(-0.05, 1.05)
+        top.grid(alpha=0.3)
+        top.legend(fontsize=8)
+        bottom.set_xlabel("training step")
+        bottom.set_ylabel(f"return, {MEAN_WINDOW}-episode mean")
+        bottom.grid(alpha=0.3)
+        tag = Path(scenario).stem if scenario.endswith(".toml") else scenario.replace("/", "-")
+        name = f"compare-{tag}.png"
+        paths.append(_save(fig, out / name))
+    return paths
+
+
 def crash_positions(run: Run) -> list[tuple[float, float, float]]:
     """(north, east, down) of the last step of every crashed or geofenced training episode."""
     last: dict[str, tuple[float, float, float]] = {}
@@ -398,6 +451,7 @@ def write_report(paths: Sequence[Path], out: Path) -> dict[str, Any]:
     figures: list[str] = []
     for r in runs:
         figures += [str(p) for p in run_figures(r, out / r.name)]
+    figures += [str(p) for p in comparison_figures(runs, out)]
     tab = tables(runs)
     atomic_write_text(out / "tables.md", markdown(tab))
     index = jsonable({"figures": figures, "tables": tab})

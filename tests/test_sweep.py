@@ -23,7 +23,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from scenarios.report import ReportError, Run, crash_positions, moving_mean, write_report
+from scenarios.report import (
+    ReportError,
+    Run,
+    crash_positions,
+    episode_return_curve,
+    moving_mean,
+    write_report,
+)
 from scenarios.sweep import SweepError, build_sweep, execute_run, load_sweep, run_sweep
 
 PRESET = Path(__file__).resolve().parents[1] / "scenarios/presets/thesis/ch5-baseline.toml"
@@ -123,14 +130,17 @@ def test_local_ray_sweep_runs_resumes_skips_and_reports(short_scenario: str,
     # The report of the sweep: every figure of every run, tables equal to the CSVs.
     index = write_report([out], tmp_path / "report")
     names = {Path(p).name for p in index["figures"]}
+    compare = "compare-short-ch5.png"
     assert names == {"reward_per_step.png", "returns_by_outcome.png", "positions.png",
-                     "crashes_by_category.png", "action_frequencies.png", "evaluations.png"}
-    assert len(index["figures"]) == 12
+                     "crashes_by_category.png", "action_frequencies.png", "evaluations.png",
+                     compare}
+    assert len(index["figures"]) == 13  # six per run, the two seeds side by side
     import matplotlib.image as mpimg
 
     for p in index["figures"]:
         img = mpimg.imread(p)
-        assert img.shape[:2] == (450, 800) and img[..., :3].std() > 0.01  # drawn, not blank
+        size = (700, 800) if Path(p).name == compare else (450, 800)
+        assert img.shape[:2] == size and img[..., :3].std() > 0.01  # drawn, not blank
     (row,) = index["tables"]["rows"]
     runs = [Path(r["dir"]) for r in summary["runs"]]
     trained = [np.mean([m["outcome"] == "caught" for m in _rows(d / "metrics.csv")])
@@ -147,6 +157,10 @@ def test_local_ray_sweep_runs_resumes_skips_and_reports(short_scenario: str,
     rewards = np.array([float(r["reward"]) for r in run.rewards])
     assert moving_mean(rewards)[-1] == pytest.approx(rewards[-100:].mean())
     assert moving_mean(rewards)[9] == pytest.approx(rewards[:10].mean())
+    steps, mean_return = episode_return_curve(run)  # the comparison figure's lower curve
+    returns = [float(m["return"]) for m in run.metrics]
+    assert list(steps) == [int(m["step"]) for m in run.metrics]
+    assert mean_return[-1] == pytest.approx(np.mean(returns[-100:]))
     crashed = [m["episode"] for m in run.metrics if m["outcome"] in ("crash", "geofence")]
     lasts = {r["episode"]: r for r in run.rewards}
     assert crash_positions(run) == [(float(lasts[e]["north_m"]), float(lasts[e]["east_m"]),
