@@ -187,10 +187,14 @@ def presets() -> list[dict[str, Any]]:
         drones = [tgt]
         env3: dict[str, Any] = {"kind": "counter3d", "image_width": 256, "image_height": 144,
                                 "max_steps": 180}
+        env3["target_x_range"] = [8.0, 14.0]
         if variant == "obstacle":
+            # The target 8-14 m ahead as in the other presets, the obstacle on the line
+            # between, 40-60 % of the way: each of the test's episodes its own geometry (the
+            # thesis' 100 AirSim episodes varied; with fixed positions ours were one episode
+            # flown 100 times).
             drones.append({"role": "obstacle", "start": [5.5, 0.0, 4.5], "behaviour": "hover"})
-        else:
-            env3["target_x_range"] = [8.0, 14.0]
+            env3.update(obstacle_between=True, obstacle_fraction_range=[0.4, 0.6])
         ps.append({
             "source": "thesis Chapter VII, Tables VII-3 and VII-4",
             "name": f"thesis/ch7-3d-{variant}",

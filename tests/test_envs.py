@@ -216,6 +216,25 @@ def test_direct_method_crashes_into_the_obstacle_drone():
     assert res["crash_categories"] == {"drone": 5}
 
 
+def test_obstacle_preset_varies_each_episode_with_the_obstacle_on_the_line():
+    """Each episode of thesis/ch7-3d-obstacle has its own target distance (8-14 m) and the
+    obstacle 40-60 % of the way to it, on the line (the test's 100 episodes are 100)."""
+    env = gym.make("counterdrone/Counter3D-v0", scenario="thesis/ch7-3d-obstacle").unwrapped
+    seen = set()
+    for seed in range(5):
+        sc = env._episode_scenario(np.random.default_rng(seed))
+        (target,) = [d.start for d in sc.drones if d.role == "target"]
+        (obstacle,) = [d.start for d in sc.drones if d.role == "obstacle"]
+        start = sc.learner.start
+        assert 8.0 <= target[0] - start[0] <= 14.0
+        f = (obstacle[0] - start[0]) / (target[0] - start[0])
+        assert 0.4 <= f <= 0.6
+        for axis in (1, 2):
+            assert obstacle[axis] == pytest.approx(start[axis] + f * (target[axis] - start[axis]))
+        seen.add(round(target[0], 3))
+    assert len(seen) == 5
+
+
 def test_pronav_catches_a_moving_target():
     env = gym.make("counterdrone/Counter3D-v0", scenario="thesis/ch7-3d-moving").unwrapped
     res = evaluate_pilot(env, ProportionalNavigation(), 5)
