@@ -101,6 +101,9 @@ LAND_TRIGGER_S = 1.0
 """Time the land detector's conditions must hold before it reports landed, s. PX4 dropped the
 LNDMC_TRIG_TIME parameter: its three stages (ground contact, maybe landed, landed) take
 0.35 + 0.25 + 0.3 s [land_detector/LandDetector.h]; one 1.0 s stage is kept here."""
+MANTHR_MIN_SLEW_PER_S = 0.05
+"""Slew rate of STABILIZED's lowest-stick thrust between 0 (landed) and MPC_MANTHR_MIN (in the
+air), norm/s: PX4's 5 %/s, 1.6 s to the default 0.08 [StickToAttitudeSetpoint]."""
 FORCE_ARM_NOTE = "force (21196) skips no arming check from MAVLink (PX4)"
 
 GUIDED_COMMANDS = frozenset((
@@ -262,6 +265,9 @@ class Commander:
         """NAV_TAKEOFF's altitude (NaN: MIS_TAKEOFF_ALT above home)."""
         self._rtl_phase = ""
         self._climb_intent = False
+        self._manthr_min = 0.0
+        """STABILIZED thrust at the lowest stick now: 0 while landed, MPC_MANTHR_MIN in the
+        air, slewed at MANTHR_MIN_SLEW_PER_S in between (PX4's _manual_throttle_minimum)."""
         self._goto: LineTrajectory | None = None
         """AUTO.LOITER flying to a reposition target (DO_REPOSITION, DO_CHANGE_ALTITUDE)."""
         self._goto_yaw = NAN
@@ -786,6 +792,7 @@ class Commander:
         self.armed = True
         self.landed = False
         self._took_off = True
+        self._manthr_min = self.params["MPC_MANTHR_MIN"]  # long airborne already
         self._arm_time = now
         self.home = Home(est.pos[0], est.pos[1], 0.0, est.yaw)
         self._ground_down = 0.0
@@ -818,6 +825,9 @@ class Commander:
                     self._ground_down = est.pos[2]
             return ControlSetpoint("off")
         self._failsafes(now)
+        lo = 0.0 if self.landed else self._pv["MPC_MANTHR_MIN"]
+        step = MANTHR_MIN_SLEW_PER_S * dt
+        self._manthr_min = min(max(lo, self._manthr_min - step), self._manthr_min + step)
         sp = self._mode_setpoint(now, dt)
         self._land_detector(now, dt, sp)
         if not self.armed:
@@ -1247,8 +1257,8 @@ class Commander:
         if state is NavState.ACRO:
             return self._acro_setpoint(st)
         if state in (NavState.MANUAL, NavState.STABILIZED):
-            thr_min = prm["MPC_MANTHR_MIN"]
-            thrust = thr_min + st.throttle * (prm["MPC_THR_MAX"] - thr_min)
+            thrust = throttle_curve(st.throttle, int(prm["MPC_THR_CURVE"]), self._manthr_min,
+                                    prm["MPC_THR_HOVER"], prm["MPC_THR_MAX"])
             self._climb_intent = st.throttle > 0.15
             return ControlSetpoint("attitude", roll=st.roll * tilt, pitch=-st.pitch * tilt,
                                    yaw=self._yaw_sp, yawspeed=yawspeed, thrust=thrust)
@@ -1364,12 +1374,30 @@ def superexpo(value: float, e: float, g: float) -> float:
     return expo(v, e) * (1.0 - g) / (1.0 - abs(v) * g)
 
 
+def throttle_curve(stick: float, curve: int, thr_min: float, hover: float,
+                   thr_max: float) -> float:
+    """PX4's STABILIZED thrust of a throttle stick (0..1, MANUAL_CONTROL z / 1000; PX4's
+    -1..1 is 2 stick - 1) [mc_att_control StickToAttitudeSetpoint::throttleCurve]: MPC_THR_CURVE
+    1 is linear from ``thr_min`` to ``thr_max``; 0 and 2 are piecewise linear through
+    ``hover`` at the centred stick (0 through the hover thrust estimate, which here is
+    MPC_THR_HOVER: this autopilot runs no estimator)."""
+    s = min(max(stick, 0.0), 1.0)
+    if curve == 1:
+        return thr_min + s * (thr_max - thr_min)
+    if s <= 0.5:
+        return thr_min + 2.0 * s * (hover - thr_min)
+    return hover + (2.0 * s - 1.0) * (thr_max - hover)
+
+
 def hover_throttle_stick(state: NavState, params: Parameters) -> float:
     """The throttle stick (0..1, MANUAL_CONTROL z / 1000) that hovers in ``state``: centre in
-    ALTCTL and POSCTL (climb-rate sticks), MPC_THR_HOVER through the linear thrust mapping of
-    MANUAL/STABILIZED (MPC_MANTHR_MIN..MPC_THR_MAX), MPC_THR_HOVER itself in ACRO."""
+    ALTCTL and POSCTL (climb-rate sticks) and in MANUAL/STABILIZED with MPC_THR_CURVE 0 or 2
+    (the centred stick is MPC_THR_HOVER), MPC_THR_HOVER through the linear curve 1
+    (MPC_MANTHR_MIN..MPC_THR_MAX, airborne), MPC_THR_HOVER itself in ACRO."""
     hover = params["MPC_THR_HOVER"]
     if state in (NavState.MANUAL, NavState.STABILIZED):
+        if int(params["MPC_THR_CURVE"]) != 1:
+            return 0.5
         lo = params["MPC_MANTHR_MIN"]
         return (hover - lo) / (params["MPC_THR_MAX"] - lo)
     if state is NavState.ACRO:

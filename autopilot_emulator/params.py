@@ -67,7 +67,14 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
     _f("MPC_THR_MIN", 0.12, 0.05, 0.5, "norm", "PX4"),
     _f("MPC_THR_MAX", 1.0, 0.0, 1.0, "norm", "PX4"),
     _f("MPC_THR_XY_MARG", 0.3, 0.0, 0.5, "norm", "PX4"),
-    _f("MPC_MANTHR_MIN", 0.08, 0.0, 1.0, "norm", "PX4"),
+    _f("MPC_MANTHR_MIN", 0.08, 0.0, 1.0, "norm",
+       "PX4: STABILIZED thrust at the lowest throttle stick once airborne (0 while landed, "
+       "slewed at 0.05/s in between)"),
+    _i("MPC_THR_CURVE", 0, 0, 2, "enum",
+       "PX4 [multicopter_stabilized_mode_params]: STABILIZED throttle stick to thrust; 0 "
+       "rescale to the hover thrust estimate (centred stick = hover), 1 no rescale (linear "
+       "MPC_MANTHR_MIN..MPC_THR_MAX), 2 rescale to MPC_THR_HOVER. No hover thrust estimator "
+       "runs here: 0 rescales to MPC_THR_HOVER, the F450's measured hover thrust, as 2 does"),
     _f("MPC_TILTMAX_AIR", 45.0, 20.0, 89.0, "deg", "PX4"),
     _f("MPC_TILTMAX_LND", 12.0, 0.0, 89.0, "deg", "PX4: tilt limit while landing"),
     _f("MPC_MAN_TILT_MAX", 35.0, 0.0, 90.0, "deg", "PX4"),

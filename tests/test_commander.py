@@ -4,6 +4,7 @@ import math
 
 import pytest
 
+from autopilot_emulator.commander import hover_throttle_stick, throttle_curve
 from autopilot_emulator.messages import (
     ACCEPTED,
     DENIED,
@@ -14,6 +15,7 @@ from autopilot_emulator.messages import (
     NavState,
     PositionTarget,
 )
+from autopilot_emulator.params import Parameters
 from tests.flight_helpers import ARM, LAND, NAN, RTL, TAKEOFF, Flight
 
 
@@ -331,6 +333,65 @@ def test_stabilized_throttle_and_roll():
     f.fly_sticks(0.6, y=500, z=560)
     roll = math.degrees(f.v.airframe.read_euler()[0])
     assert roll == pytest.approx(0.5 * f.cmd.params["MPC_MAN_TILT_MAX"], abs=3.0)
+
+
+def test_throttle_curve_is_px4s():
+    """MPC_THR_CURVE 0 (and 2): piecewise linear MPC_MANTHR_MIN -> MPC_THR_HOVER at the
+    centred stick -> MPC_THR_MAX; 1: linear from MPC_MANTHR_MIN to MPC_THR_MAX."""
+    for curve in (0, 2):
+        assert throttle_curve(0.0, curve, 0.08, 0.27, 1.0) == pytest.approx(0.08)
+        assert throttle_curve(0.25, curve, 0.08, 0.27, 1.0) == pytest.approx(0.175)
+        assert throttle_curve(0.5, curve, 0.08, 0.27, 1.0) == pytest.approx(0.27)
+        assert throttle_curve(0.75, curve, 0.08, 0.27, 1.0) == pytest.approx(0.635)
+        assert throttle_curve(1.0, curve, 0.08, 0.27, 1.0) == pytest.approx(1.0)
+    assert throttle_curve(0.5, 1, 0.08, 0.27, 1.0) == pytest.approx(0.54)
+    assert throttle_curve(0.25, 1, 0.08, 0.27, 0.9) == pytest.approx(0.285)
+    p = Parameters()
+    assert p["MPC_THR_CURVE"] == 0 and p["MPC_MANTHR_MIN"] == 0.08 and p["MPC_THR_MAX"] == 1.0
+    assert hover_throttle_stick(NavState.STABILIZED, p) == 0.5
+    p.set("MPC_THR_CURVE", 1)
+    assert hover_throttle_stick(NavState.STABILIZED, p) == pytest.approx((0.27 - 0.08) / 0.92)
+
+
+def _stabilized_from_hover(params=None):
+    """The F450 settled at 10 m in POSCTL, then STABILIZED at the hover stick of the curve."""
+    f = Flight(params)
+    f.takeoff(10.0)
+    f.sticks()
+    assert f.set_mode(NavState.POSCTL).accepted
+    f.fly_sticks(2.0)
+    assert f.set_mode(NavState.STABILIZED).accepted
+    return f, round(1000 * hover_throttle_stick(NavState.STABILIZED, f.cmd.params))
+
+
+def test_stabilized_hovers_at_mid_stick():
+    """Regression: the linear mapping put hover at 21 % stick; PX4's default curve puts
+    MPC_THR_HOVER (the F450's measured hover thrust) at the centred stick."""
+    f, z = _stabilized_from_hover()
+    assert z == 500
+    alt0 = -f.pos()[2]
+    for _ in range(5):
+        f.fly_sticks(1.0, z=500)
+        assert f.cmd.thrust_sp == pytest.approx(f.cmd.params["MPC_THR_HOVER"])
+        assert abs(-f.pos()[2] - alt0) < 0.25 and abs(f.vel()[2]) < 0.1
+    f.fly_sticks(2.0, z=350)  # below the centre: descends
+    assert -f.pos()[2] < alt0 - 1.0 and f.vel()[2] > 0.5
+    low = -f.pos()[2]
+    f.fly_sticks(3.0, z=650)  # above: climbs
+    assert -f.pos()[2] > low + 1.0 and f.vel()[2] < -0.5
+
+
+def test_stabilized_linear_curve_hovers_at_its_stick():
+    """MPC_THR_CURVE 1: no rescale; the hover stick is where the line crosses MPC_THR_HOVER
+    (the station's hello tells the page)."""
+    f, z = _stabilized_from_hover({"MPC_THR_CURVE": 1})
+    assert z == 207
+    f.fly_sticks(0.5, z=z)
+    alt0 = -f.pos()[2]
+    f.fly_sticks(4.0, z=z)
+    assert abs(-f.pos()[2] - alt0) < 0.3
+    f.fly_sticks(2.0, z=500)  # mid stick on the line is 0.54 thrust: twice the hover's
+    assert -f.pos()[2] > alt0 + 3.0
 
 
 def test_manual_control_loss_triggers_rc_failsafe():

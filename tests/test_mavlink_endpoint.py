@@ -288,7 +288,7 @@ def test_manual_control_drives_posctl_and_stabilized() -> None:
     rig.loop.run(3.0, each)
     assert rig.airframe.read_position_velocity()[3] > 2.0  # forward = north at yaw 0
     c.set_mode_px4(7)
-    sticks[:] = [0, 0, 210, 0]
+    sticks[:] = [0, 0, 500, 0]  # centred: hover thrust (MPC_THR_CURVE 0)
     rig.loop.run(1.0, each)
     msgs = rig.client.recv()
     assert [r for _, r in rig.acks(msgs)] == [0, 0, 0]

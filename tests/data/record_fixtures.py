@@ -129,10 +129,10 @@ def record_manual(path: Path) -> Endpoint:
     s.fly(3.0)
     s.sticks = (0, 0, 500, 0)
     s.fly(3.0)
-    s.sticks = (0, 0, 210, 0)  # about hover thrust in STABILIZED
+    s.sticks = (0, 0, 500, 0)  # centred: hover thrust in STABILIZED (MPC_THR_CURVE 0)
     c.set_mode_px4(7)
     s.fly(1.5)
-    s.sticks = (0, 200, 210, 0)  # roll right a little
+    s.sticks = (0, 200, 500, 0)  # roll right a little
     s.fly(1.0)
     s.sticks = (0, 0, 500, 0)
     c.set_mode_px4(3)  # back to POSCTL: centred sticks hold
