@@ -320,6 +320,8 @@ class TrainResult:
     best_eval: dict[str, Any] | None
     last_eval: dict[str, Any] | None
     wall_time_s: float
+    demonstrations: int
+    """Demonstration rows the replay memory holds (DQfD's permanent rows; 0 without)."""
     agent: DQNAgent = field(repr=False)
 
 
@@ -636,7 +638,8 @@ def train(
         env.close()
         if eval_env is not None:
             eval_env.close()
-    return TrainResult(out, step, episode, best_eval, last_eval, elapsed(), agent)
+    return TrainResult(out, step, episode, best_eval, last_eval, elapsed(), memory.n_demo,
+                       agent)
 
 
 # ------------------------------------------------------------------------------ load / CLI
@@ -699,6 +702,7 @@ def main_train(
         "steps": result.steps,
         "episodes": result.episodes,
         "wall_time_s": round(result.wall_time_s, 3),
+        "demonstrations": result.demonstrations,
         "best_eval": result.best_eval,
         "last_eval": result.last_eval,
     }
@@ -708,7 +712,8 @@ def main_train(
         ev = result.last_eval or {}
         print(
             f"{result.out_dir}: {result.steps} steps, {result.episodes} episodes, "
-            f"{result.wall_time_s:.1f} s; last evaluation success {ev.get('success_rate')}"
+            f"{result.demonstrations} demonstration rows, {result.wall_time_s:.1f} s; last "
+            f"evaluation success {ev.get('success_rate')}"
         )
     return 0
 

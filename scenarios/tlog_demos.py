@@ -6,16 +6,24 @@ incoming frames fed at their recorded simulated times, deviation 0). At every ag
 after the pilot took control (OFFBOARD or a manual mode), the observation is built as the
 environment builds it, the pilot's commands during the period are classified into the
 environment's discrete actions (a period without a new command keeps the one in effect, as
-the autopilot does), and the reward is the environment's; the episode ends at the learner's
-first event, inside its period as in the environment. Periods before any classifiable
-command give no transition.
+the autopilot does), and the reward is the environment's. A period [t_k, t_k+1) holds the
+commands the endpoint handled from t_k on, up to (not at) t_k+1: one handled at t_k acts in
+that period (the observation at t_k is taken before it is handled). The episode ends at the
+learner's first event, inside its period as in the environment. Periods before any
+classifiable command give no transition.
 
-Classification: SET_POSITION_TARGET_LOCAL_NED forward velocity -> forward; zero horizontal
-velocity with a yaw setpoint left/right of the heading -> yaw left/right; a vertical
-velocity -> down/up. MANUAL_CONTROL (the dominant stick over the period): yaw stick
-(|r| > 300) -> yaw, throttle away from the stick that hovers in the mode flown (|z - z_hover|
-> 150; z_hover 500 in ALTCTL/POSCTL, the hover thrust's stick in STABILIZED/ACRO: a pilot
-station's STABILIZED sessions) -> up/down, pitch stick forward (x > 300) -> forward.
+Classification into Counter3D's actions (0 forward, 1 yaw left, 2 yaw right, 3 down, 4 up):
+SET_POSITION_TARGET_LOCAL_NED forward velocity -> forward; zero horizontal velocity with a
+yaw setpoint left/right of the heading -> yaw left/right; a vertical velocity -> down/up.
+MANUAL_CONTROL (a pilot station's or QGC's sticks, whatever the mode): the mean of the sticks
+in effect over the period, time-weighted as the autopilot flew them (the one in effect at
+the period's start included; a burst handled at one instant, such as the sticks a station
+sends during its countdown at t = 0, counts as its last), the first that applies of: yaw
+stick (|r| > 300) -> yaw left/right; throttle away from the stick that hovers in the mode
+flown (|z - z_hover| > 150; z_hover 500 in ALTCTL/POSCTL and in STABILIZED with PX4's
+default MPC_THR_CURVE 0, MPC_THR_HOVER's stick in ACRO and with curve 1) -> up/down; pitch
+stick forward (x > 300) -> forward. Sticks near the centre (or roll alone, or pitch back:
+Counter3D has no action for them) classify as nothing: the action in effect goes on.
 """
 
 from __future__ import annotations
@@ -96,7 +104,9 @@ def tlog_demonstrations(path: str | Path, episode_id: int = -2_000_000) -> Trans
     rows: list[tuple[Any, ...]] = []
     idx = 0
     obs = None
-    window: list[Any] = []
+    window: list[tuple[int, Any]] = []  # (handled at, us; message) of the period so far
+    period_start_us = 0
+    stick_before: Any = None  # the MANUAL_CONTROL in effect when the period began
     yaw0 = 0.0
     in_effect: int | None = None
     k = 0
@@ -104,11 +114,12 @@ def tlog_demonstrations(path: str | Path, episode_id: int = -2_000_000) -> Trans
     end_us = records[-1][0] - base
     while ss.sim.time_s * 1e6 <= end_us:
         now_us = int(round(ss.sim.time_s * 1e6))
+        arrived = []  # handled in this step: in effect from now on, i.e. in the next period
         while idx < len(incoming) and incoming[idx][0] <= now_us:
             link.client.write(incoming[idx][1])
             if incoming[idx][2].get_type() in ("SET_POSITION_TARGET_LOCAL_NED",
                                                "MANUAL_CONTROL"):
-                window.append(incoming[idx][2])
+                arrived.append((incoming[idx][0], incoming[idx][2]))
             idx += 1
         link.client.inbox.clear()
         if ss.sim.steps == 0:
@@ -123,7 +134,8 @@ def tlog_demonstrations(path: str | Path, episode_id: int = -2_000_000) -> Trans
             new_obs, dist = _observe(ss, cfg, nav)
             if obs is not None:
                 z_hover = 1000.0 * hover_throttle_stick(cmd.nav_state, cmd.params)
-                action = _classify(window, yaw0, z_hover)
+                action = _classify(window, yaw0, z_hover, stick_before, period_start_us,
+                                   now_us)
                 if action is None:
                     action = in_effect  # no new command: the autopilot flies the last one
                 in_effect = action
@@ -135,9 +147,13 @@ def tlog_demonstrations(path: str | Path, episode_id: int = -2_000_000) -> Trans
                     k += 1
                 if events:
                     break  # the episode ended inside this period, as in the environment
+            stick_before = next((m for _, m in reversed(window)
+                                 if m.get_type() == "MANUAL_CONTROL"), stick_before)
             window = []
+            period_start_us = now_us
             yaw0 = wrap_pi(ss.learner.airframe.read_euler()[2])
             obs, dist_prev = (new_obs, dist) if active else (None, dist)
+        window.extend(arrived)
         loop.step()
     loop.close()
     if not rows:
@@ -175,16 +191,34 @@ def _observe(ss: ScenarioSim, cfg: EnvConfig, nav: Any) -> tuple[dict[str, np.nd
     return obs, math.dist(truth, target)
 
 
-def _classify(window: list[Any], yaw0: float, z_hover: float = 500.0) -> int | None:
+def _classify(window: list[tuple[int, Any]], yaw0: float, z_hover: float = 500.0,
+              stick_before: Any = None, start_us: int = 0, end_us: int = 0) -> int | None:
     """The period's action: the most frequent classification of its setpoints (yaw relative
-    to the heading at the period's start), else of its mean sticks."""
-    sps = [m for m in window if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"]
+    to the heading at the period's start), else of its sticks' time-weighted mean (see
+    ``stick_means``)."""
+    sps = [m for _, m in window if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"]
     if sps:
         votes = [a for a in (classify_setpoint(m, yaw0) for m in sps) if a is not None]
         return max(set(votes), key=votes.count) if votes else None
-    sticks = [m for m in window if m.get_type() == "MANUAL_CONTROL"]
-    if sticks:
-        return classify_sticks(float(np.mean([m.x for m in sticks])),
-                               float(np.mean([m.z for m in sticks])),
-                               float(np.mean([m.r for m in sticks])), z_hover)
-    return None
+    sticks = [(t, m) for t, m in window if m.get_type() == "MANUAL_CONTROL"]
+    means = stick_means(sticks, stick_before, start_us, end_us)
+    return None if means is None else classify_sticks(*means, z_hover)
+
+
+def stick_means(sticks: list[tuple[int, Any]], before: Any, start_us: int, end_us: int
+                ) -> tuple[float, float, float] | None:
+    """Mean x, z, r of the MANUAL_CONTROL in effect over [start_us, end_us): ``before`` (the
+    one handled last before the period) until the first of ``sticks`` (handled at their
+    times, in order), each of them until the next; a burst handled at one time counts only
+    its last. None when no stick was in effect."""
+    points = ([(start_us, before)] if before is not None else []) + sticks
+    if not points:
+        return None
+    sx = sz = sr = total = 0.0
+    for (t, m), nxt in zip(points, [*points[1:], (end_us, None)], strict=True):
+        w = float(max(nxt[0], start_us) - max(t, start_us))
+        sx, sz, sr, total = sx + w * m.x, sz + w * m.z, sr + w * m.r, total + w
+    if total <= 0.0:  # everything at the period's last instant
+        m = points[-1][1]
+        return float(m.x), float(m.z), float(m.r)
+    return sx / total, sz / total, sr / total

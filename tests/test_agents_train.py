@@ -275,6 +275,7 @@ def test_cli_entry_points(tmp_path: Path, capsys: pytest.CaptureFixture[str]) ->
     assert main_train(argv, make_grid_chase) == 0
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert summary["steps"] == 200 and summary["last_eval"]["episodes"] == 3
+    assert summary["demonstrations"] == 0  # none given
     cfg = json.loads((out / "config.json").read_text())
     assert cfg["scenario"] == "grid" and cfg["seed"] == 5 and cfg["dqn"]["lr"] == 0.001
     assert cfg["epsilon"]["warmup_steps"] == 50 and cfg["replay"]["capacity"] == 500

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import asyncio
 import base64
+import bisect
 import json
 import math
 import os
@@ -23,14 +24,18 @@ import cv2
 import numpy as np
 import pytest
 from playwright.sync_api import Browser, Page, sync_playwright
+from pymavlink.dialects.v20 import common as mavlink2
 
+from autopilot_emulator.commander import hover_throttle_stick
 from autopilot_emulator.messages import NavState
+from autopilot_emulator.params import Parameters
 from autopilot_emulator.tlog import read_records
 from scenarios.pilot_station.episodes import StationConfig
-from scenarios.pilot_station.server import PilotStation
+from scenarios.pilot_station.server import PilotStation, hover_sticks
 from scenarios.presets import resolve
-from scenarios.tlog_demos import tlog_demonstrations
+from scenarios.tlog_demos import classify_sticks, tlog_demonstrations
 from sim_bridge.bridge import replay
+from sim_bridge.envs.core import EnvConfig
 
 SCENARIO = "thesis/ch7-3d-stationary"  # learner hovering at 4 m, target 11 m ahead at 5 m
 
@@ -291,14 +296,12 @@ def test_token_required_beyond_loopback(tmp_path: Path) -> None:
     assert st.allowed_hosts() is None  # a wildcard bind: the token guards it
 
 
-def test_scripted_stick_pilot_catches_stationary_target_in_stabilized(
-        make_station: Callable[..., PilotStation]) -> None:
-    """A scripted pilot (not a person) flies the station's WebSocket sticks in STABILIZED,
-    from the HUD alone (the thesis' external means: distance, bearing and elevation of the
-    target), and catches the stationary target: the channel end to end."""
+def fly_scripted_pilot(st: PilotStation) -> None:
+    """A scripted pilot (not a person) on the station's WebSocket sticks, from the HUD alone
+    (the thesis' external means: distance, bearing and elevation of the target): start an
+    episode and fly it until it ends. Throttle around the mode's hover stick (the hello's)."""
     import aiohttp
 
-    st = make_station(mode="stabilized", time_limit_s=90.0)
     ws_url, origin = _ws_url(st)
 
     async def fly() -> None:
@@ -323,7 +326,7 @@ def test_scripted_stick_pilot_catches_stationary_target_in_stabilized(
                 await asyncio.sleep(0.025)
                 if not hello or "target_distance_m" not in hud:
                     continue
-                hover = hello["hover_throttle"]["stabilized"]
+                hover = hello["hover_throttle"][st.config.mode]
                 dist = hud["target_distance_m"]
                 bearing = math.radians(hud["target_bearing_deg"])
                 elev = math.radians(hud["target_elevation_deg"])
@@ -353,6 +356,16 @@ def test_scripted_stick_pilot_catches_stationary_target_in_stabilized(
 
     run_async(fly)
     st.stop_thread()  # the episode's .tlog closed
+
+
+def test_scripted_stick_pilot_catches_stationary_target_in_stabilized(
+        make_station: Callable[..., PilotStation]) -> None:
+    """The scripted pilot flies the station's WebSocket sticks in STABILIZED (hover at the
+    centred throttle, PX4's MPC_THR_CURVE 0) and catches the stationary target: the channel
+    end to end."""
+    st = make_station(mode="stabilized", time_limit_s=90.0)
+    assert hover_sticks()["stabilized"] == 0.5  # what the page's hello says
+    fly_scripted_pilot(st)
     summary = json.loads((st.runner.folder / "episode-0001.json").read_text())
     assert summary["outcome"] == "caught", summary["outcome"]
     assert summary["mode"] == "stabilized"
@@ -369,6 +382,75 @@ def test_scripted_stick_pilot_catches_stationary_target_in_stabilized(
     demos = tlog_demonstrations(tlog)
     assert len(demos.action) >= 3 and demos.terminated[-1]
     assert 0 in set(demos.action.tolist())  # forward: the pitch stick that flew it there
+
+
+def stick_actions_of(tlog: Path, rows: int, end_s: float) -> list[int]:
+    """The Counter3D actions of the last ``rows`` agent periods before ``end_s`` (the catch),
+    by the rule scenarios.tlog_demos documents, recomputed from the .tlog's incoming
+    MANUAL_CONTROL at the times the endpoint handled them: the sticks in effect sampled every
+    millisecond of each period [t_k, t_k+1) (exact: the endpoint polls at multiples of 4 ms),
+    their mean classified, a period that classifies as nothing keeping the action before."""
+    cfg = EnvConfig.from_scenario(resolve(SCENARIO), {})
+    period_us = round(cfg.agent_period_s * 1e6)
+    z_hover = 1000.0 * hover_throttle_stick(NavState.STABILIZED, Parameters())
+    assert z_hover == 500.0  # PX4's MPC_THR_CURVE 0: the centred stick hovers
+    records = read_records(tlog)
+    base = records[0][0]
+    codec = mavlink2.MAVLink(None)
+    times: list[int] = []
+    values: list[tuple[int, int, int]] = []
+    for t_us, frame in records:
+        msg = codec.decode(bytearray(frame))
+        if msg.get_type() == "MANUAL_CONTROL" and msg.get_srcSystem() == 255:
+            times.append(t_us - base)
+            values.append((msg.x, msg.z, msg.r))
+    end_us = round(end_s * 1e6)
+    last_start = (-(-end_us // period_us) - 1) * period_us  # the period the catch ends
+    actions: list[int] = []
+    for k in range(rows):
+        lo = last_start - (rows - 1 - k) * period_us
+        grid = range(lo, min(lo + period_us, end_us), 1000)
+        held = [values[bisect.bisect_right(times, t) - 1] for t in grid]
+        assert bisect.bisect_right(times, lo) > 0, "a stick in effect from the period's start"
+        x, z, r = (float(np.mean([v[i] for v in held])) for i in range(3))
+        a = classify_sticks(x, z, r, z_hover)
+        if a is None:
+            assert actions, "the first demonstration row has a classifiable stick"
+            a = actions[-1]
+        actions.append(a)
+    return actions
+
+
+def test_station_episode_is_a_train_demonstration(
+        make_station: Callable[..., PilotStation], tmp_path: Path,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    """Issue 13, item 4: a station episode (the scripted pilot's sticks in STABILIZED) is a
+    demonstration for ``counterdrone train --demo-tlog``: its .tlog converts into Counter3D
+    transitions whose actions are the sticks' by the documented rule, and train loads every
+    one of them into its replay memory."""
+    from scenarios.cli import main
+
+    st = make_station(mode="stabilized", time_limit_s=90.0)
+    fly_scripted_pilot(st)
+    summary = json.loads((st.runner.folder / "episode-0001.json").read_text())
+    assert summary["outcome"] == "caught", summary["outcome"]
+    tlog = st.runner.folder / summary["tlog"]
+    demos = tlog_demonstrations(tlog)
+    n = len(demos.action)
+    assert n >= 3 and demos.terminated[-1] and not demos.terminated[:-1].any()
+    assert demos.reward[-1] == 100.0  # the catch's reward (reward_ch6)
+    actions = demos.action.tolist()
+    assert set(actions) <= set(range(5)) and 0 in actions
+    assert actions == stick_actions_of(tlog, n, summary["time_to_catch_s"])
+    capsys.readouterr()
+    out = tmp_path / "run"
+    assert main(["train", SCENARIO, "--out", str(out), "--steps", "3", "--demo-tlog", str(tlog),
+                 "--pretrain_steps", "2", "--eval_interval", "0", "--eval_episodes", "1",
+                 "--no-progress", "--no-save_replay", "--json"]) == 0
+    report = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert report["demonstrations"] == n  # every transition of the tlog, no more
+    assert report["steps"] == 3
+    assert json.loads((out / "config.json").read_text())["dqn"]["dqfd"] is True
 
 
 STUB_RC = """
