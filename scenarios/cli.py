@@ -269,9 +269,11 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         result = bench_station(changes=args.station_changes)
         if not args.json:
             r = result["station"]
-            for key, what in (("stick_to_endpoint", "stick change to MANUAL_CONTROL at the "
-                               "endpoint"), ("frame_rendered_to_drawn", "frame rendered to "
-                                             "frame drawn in the page")):
+            for key, what in (("stick_to_endpoint", "stick change in the page to "
+                               "MANUAL_CONTROL at the endpoint"),
+                              ("stick_to_endpoint_cdp", "  the same from Playwright's call"),
+                              ("frame_rendered_to_drawn", "frame rendered to frame drawn in "
+                               "the page")):
                 v = r[key]
                 print(f"{what}: median {v['median_ms']} ms, p95 {v['p95_ms']} ms "
                       f"({v['n']} samples)")

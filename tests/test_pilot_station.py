@@ -289,6 +289,39 @@ def test_bad_messages_dropped_and_counted(make_station: Callable[..., PilotStati
     assert st.runner.phase == "ready"
 
 
+def test_sticks_bunched_together_are_forwarded_not_dropped(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Regression: the station dropped any stick message within 15 ms of the last, so two
+    that the network or a busy event loop delivered together lost the newer one. Its token
+    bucket forwards a burst of STICK_BURST and STICK_RATE_HZ on average; beyond that a page
+    is rate-limited and counted (the clock is the test's, not the machine's)."""
+    from scenarios.pilot_station import server
+
+    st = PilotStation(StationConfig(scenario=SCENARIO, out_dir=tmp_path, urls=()), resolve,
+                      port=0)
+    pilot = server._Client(ws=None)  # type: ignore[arg-type]
+    st._pilot = pilot
+    clock = [100.0]
+    monkeypatch.setattr(server.time, "monotonic", lambda: clock[0])
+
+    def stick(x: int) -> None:
+        st.handle_message(pilot, json.dumps({"t": "sticks", "x": x, "y": 0, "z": 500, "r": 0}))
+
+    stick(1)
+    clock[0] += 0.001
+    stick(2)  # 1 ms later: forwarded (the old rule dropped it)
+    assert st.sticks_forwarded == 2 and st.rate_limited == 0
+    for x in range(3, 13):  # a flood at one instant: the burst, then nothing
+        stick(x)
+    assert st.sticks_forwarded == server.STICK_BURST and st.rate_limited == 9
+    clock[0] += 1.0  # a second at 50 Hz (the page's most) all goes through
+    for _ in range(50):
+        clock[0] += 0.02
+        stick(0)
+    assert st.sticks_forwarded == server.STICK_BURST + 50 and st.rate_limited == 9
+    assert not st.rejected
+
+
 def test_token_required_beyond_loopback(tmp_path: Path) -> None:
     st = PilotStation(StationConfig(scenario=SCENARIO, out_dir=tmp_path, urls=()), resolve,
                       host="0.0.0.0", port=0)

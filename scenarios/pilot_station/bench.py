@@ -3,10 +3,13 @@
 A real Chromium (Debian's, through Playwright) flies the station with a stubbed standard
 gamepad on this machine's loopback:
 
-- stick to endpoint: the stub's pitch axis changes (the clock read just before Playwright
-  sets it) until the vehicle's endpoint hands a MANUAL_CONTROL with the new value to the
-  commander (the page's 40 Hz stick timer, the WebSocket, the station's MAVLink UDP link and
-  the endpoint's 50 Hz poll, all included);
+- stick to endpoint: the stub's pitch axis changes in the page (the page's clock,
+  ``performance.timeOrigin + performance.now()``, read as it sets the axis; the system clock
+  on both sides) until the vehicle's endpoint hands a MANUAL_CONTROL with the new value to
+  the commander (the page's 5 ms stick poll and its send rule, the WebSocket, the station's
+  MAVLink UDP link and the endpoint's 50 Hz poll, all included). ``stick_to_endpoint_cdp``
+  is the same from just before Playwright asks the page to set the axis (the DevTools
+  protocol's trip into the page included: the figure before 2026-12-16's change);
 - frame rendered to frame drawn: from the end of the render and JPEG encoding in the
   simulation thread to the page's report that the frame is on the canvas (the report's own
   trip back over the WebSocket included).
@@ -39,6 +42,11 @@ Object.defineProperty(Navigator.prototype, "getGamepads",
 """
 
 
+SET_PITCH = """v => { window.__pad.axes[3] = v;
+  return performance.timeOrigin + performance.now(); }"""
+"""Set the stub's pitch axis; the page's clock (epoch ms) as it did."""
+
+
 def _stats(ms: list[float]) -> dict[str, Any]:
     if not ms:
         return {"n": 0, "median_ms": None, "p95_ms": None}
@@ -60,7 +68,7 @@ def bench_station(changes: int = 100, scenario: str = "thesis/ch7-3d-stationary"
     st = PilotStation(StationConfig(scenario=scenario, out_dir=out_dir, urls=(),
                                     mode="altctl"), resolve, port=0)
     st.start_in_thread()
-    seen: list[tuple[float, int]] = []
+    seen: list[tuple[float, float, int]] = []
     try:
         bridge = st.runner.bridge
         assert bridge is not None and bridge.loop is not None
@@ -68,11 +76,13 @@ def bench_station(changes: int = 100, scenario: str = "thesis/ch7-3d-stationary"
         original = cmd.set_manual_control
 
         def hooked(mc: ManualControl, now: float) -> Result:
-            seen.append((time.perf_counter(), mc.x))
+            seen.append((time.perf_counter(), time.time(), mc.x))
             return original(mc, now)
 
         cmd.set_manual_control = hooked  # type: ignore[method-assign]
         stick_ms: list[float] = []
+        cdp_ms: list[float] = []
+        clock_misses = 0
         with sync_playwright() as p:
             browser = p.chromium.launch(executable_path=exe, args=["--no-sandbox"])
             page = browser.new_page()
@@ -89,14 +99,16 @@ def bench_station(changes: int = 100, scenario: str = "thesis/ch7-3d-stationary"
                 value = 300 if value != 300 else -300
                 time.sleep(rng.uniform(0.05, 0.12))  # out of step with the page's timer
                 n0 = len(seen)
-                t0 = time.perf_counter()
+                t0, w0 = time.perf_counter(), time.time()
                 # Right stick up = -1 = pitch forward: axis 3 = -value / 1000.
-                page.evaluate(f"window.__pad.axes[3] = {-value / 1000.0}")
+                set_ms = page.evaluate(SET_PITCH, -value / 1000.0)
+                clock_misses += not w0 * 1e3 - 1.0 <= set_ms <= time.time() * 1e3 + 1.0
                 end = t0 + 2.0
                 while time.perf_counter() < end:
-                    hit = next((t for t, x in seen[n0:] if x == value), None)
+                    hit = next(((t, w) for t, w, x in seen[n0:] if x == value), None)
                     if hit is not None:
-                        stick_ms.append((hit - t0) * 1e3)
+                        cdp_ms.append((hit[0] - t0) * 1e3)
+                        stick_ms.append(hit[1] * 1e3 - set_ms)
                         break
                     time.sleep(0.0005)
             frames_drawn = page.evaluate("window.station.framesDrawn")
@@ -109,6 +121,8 @@ def bench_station(changes: int = 100, scenario: str = "thesis/ch7-3d-stationary"
     return {"station": {
         "scenario": scenario, "browser": Path(exe).name, "changes": changes,
         "stick_to_endpoint": _stats(stick_ms),
+        "stick_to_endpoint_cdp": _stats(cdp_ms),
+        "page_clock_outside_the_call": clock_misses,
         "frame_rendered_to_drawn": _stats(frame_ms),
         "frames_rendered": status["frames_rendered"], "frames_drawn": frames_drawn,
         "fps": st.config.fps, "rejected_total": status["rejected_total"],

@@ -45,8 +45,11 @@ MAX_TEXT_BYTES = 1024
 """A page message longer than this is dropped (the longest valid one is ~80 bytes)."""
 MAX_WS_MESSAGE_BYTES = 64 * 1024
 """aiohttp closes a WebSocket on a message beyond this."""
-MIN_STICK_INTERVAL_S = 0.015
-"""Sticks closer together than this are not forwarded (at most ~66 Hz; the page sends 40)."""
+STICK_RATE_HZ = 66.0
+STICK_BURST = 3.0
+"""Sticks are forwarded within a token bucket: STICK_RATE_HZ on average, STICK_BURST at once
+(the page sends at most 50 Hz with a burst of 2; the bucket's margin lets messages that the
+network or a busy event loop bunched together through instead of dropping the newest)."""
 STICKS_FRESH_S = 0.5
 """A pilot whose sticks are older than this is not flying (COM_RC_LOSS_T)."""
 HUD_HZ = 10.0
@@ -99,6 +102,8 @@ class PilotStation:
         self._clients: list[_Client] = []
         self._pilot: _Client | None = None
         self._last_sticks = -math.inf
+        self._stick_tokens = STICK_BURST
+        self._tokens_at = -math.inf
         self._sent_at: dict[int, float] = {}
         self._loop: asyncio.AbstractEventLoop | None = None
         self._runner_web: web.AppRunner | None = None
@@ -422,9 +427,13 @@ class PilotStation:
                     and -1000 <= r <= 1000):
                 return self._reject("out_of_range")
             now = time.monotonic()
-            if now - self._last_sticks < MIN_STICK_INTERVAL_S:
+            self._stick_tokens = min(STICK_BURST, self._stick_tokens
+                                     + (now - self._tokens_at) * STICK_RATE_HZ)
+            self._tokens_at = now
+            if self._stick_tokens < 1.0:
                 self.rate_limited += 1
                 return None
+            self._stick_tokens -= 1.0
             self._last_sticks = now
             self.sticks_forwarded += 1
             self.link.send_manual(x, y, z, r)

@@ -1,11 +1,14 @@
 // The pilot station page: camera frames from the WebSocket onto the canvas, the HUD, and the
 // sticks while a gamepad or the keyboard is active (as QGroundControl sends its joystick):
-// every 25 ms (40 Hz), and at once on a change when 20 ms have passed since the last (at most
-// 50 Hz). Closing the page stops the sticks: the autopilot's RC-loss failsafe takes over.
+// unchanged every 25 ms (40 Hz), a change at the next 5 ms poll, within a token bucket of 50
+// messages a second and a burst of 2 (so a change right after a keep-alive does not wait for
+// a gap, and a moving stick streams at 50 Hz). Closing the page stops the sticks: the
+// autopilot's RC-loss failsafe takes over.
 "use strict";
 
 const STICK_PERIOD_MS = 25;
-const STICK_MIN_GAP_MS = 20;
+const STICK_RATE_HZ = 50;
+const STICK_BURST = 2;
 const POLL_MS = 5;
 const HEADER_BYTES = 24;  // "CDV1", seq u32, sim time f64, width u16, height u16, length u32
 
@@ -114,6 +117,8 @@ function connect() {
 
 let startHeld = false;
 let lastSentAt = -1e9;
+let tokens = STICK_BURST;
+let refilledAt = performance.now();
 function tick() {
   const pad = firstPad();
   let s = null;
@@ -132,9 +137,11 @@ function tick() {
   const now = performance.now();
   const last = station.lastSticks;
   const changed = !last || last.x !== s.x || last.y !== s.y || last.z !== s.z || last.r !== s.r;
-  const gap = now - lastSentAt;
-  if (!(gap >= STICK_PERIOD_MS || (changed && gap >= STICK_MIN_GAP_MS))) return;
+  tokens = Math.min(STICK_BURST, tokens + (now - refilledAt) * STICK_RATE_HZ / 1000);
+  refilledAt = now;
+  if (!(changed || now - lastSentAt >= STICK_PERIOD_MS) || tokens < 1) return;
   if (send({t: "sticks", x: s.x, y: s.y, z: s.z, r: s.r})) {
+    tokens -= 1;
     lastSentAt = now;
     station.sticksSent += 1;
     station.lastSticks = s;
