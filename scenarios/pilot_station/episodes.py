@@ -58,10 +58,6 @@ PATH_HZ = 10.0
 """Rate of the episode summary's path samples, Hz of simulated time."""
 RC_LOSS = "manual control lost"
 """The commander's failsafe reason when MANUAL_CONTROL stops."""
-RENDER_CLEAR_S = 0.006
-"""A frame due less than this before the endpoint's next poll waits until after the poll: a
-render (3-4 ms here, more on a loaded machine) would hold the poll, and with it every stick
-that arrived, back; a frame already half a period late is rendered at once."""
 MAX_SLEEP_S = 0.004
 """The simulation thread's longest sleep (it wakes for the next step, the next frame, or this:
 a start or stop request waits no longer)."""
@@ -270,7 +266,6 @@ class EpisodeRunner:
         sim0 = 0.0
         while not self._stop.is_set():
             wake = time.monotonic() + MAX_SLEEP_S
-            defer_frame = False
             if self._start.is_set():
                 self._start.clear()
                 if self.phase in ("countdown", "running"):
@@ -311,25 +306,18 @@ class EpisodeRunner:
                             break
                 if steps >= 500:  # fell behind (a slow machine): drop the backlog
                     wall0, sim0 = now_wall, sim.time_s
-                # Wall times of the next step and of the endpoints' next poll (a step whose
-                # number is a multiple of poll_every), as the loop above reaches them.
-                speed = self.config.speed
-                wake = min(wake, wall0 + (sim.time_s + 0.5 * sim.dt - sim0) / speed)
-                to_poll = (-sim.steps) % loop.poll_every
-                poll_wall = wall0 + (sim.time_s + (to_poll + 0.5) * sim.dt - sim0) / speed
-                defer_frame = poll_wall - now_wall < RENDER_CLEAR_S and \
-                    now_wall - next_frame < 0.5 * frame_dt  # render after the poll
+                # The wall time at which the loop above takes the next step: no later wake-up
+                # (an endpoint poll, and the sticks it hands on, waits for it).
+                wake = min(wake, wall0 + (sim.time_s + 0.5 * sim.dt - sim0) / self.config.speed)
             self._sim_time = sim.time_s
-            if now_wall >= next_frame and not defer_frame:
+            if now_wall >= next_frame:
                 self._frame(bridge)
                 self._update_hud(bridge)
                 next_frame = max(next_frame + frame_dt, now_wall)  # on schedule unless late
             if loop.tlog is not None and now_wall - last_flush > 1.0:
                 loop.tlog.flush()  # a killed station loses at most a second of log
                 last_flush = now_wall
-            if not defer_frame:
-                wake = min(wake, next_frame)
-            time.sleep(max(0.0, wake - time.monotonic()))
+            time.sleep(max(0.0, min(wake, next_frame) - time.monotonic()))
 
     def _record_path(self, bridge: Bridge) -> None:
         ep = self.episode
