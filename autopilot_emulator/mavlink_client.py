@@ -9,7 +9,8 @@ from typing import Any
 from pymavlink.dialects.v20 import common as mavlink
 
 from autopilot_emulator import wire
-from autopilot_emulator.mavlink_endpoint import COMPID, Transport
+from autopilot_emulator.link import COMPID
+from autopilot_emulator.mavlink_endpoint import Transport
 from autopilot_emulator.messages import PositionTarget
 
 GCS_SYSID = 255

@@ -29,6 +29,14 @@ from pymavlink.dialects.v20 import common as mavlink
 from autopilot_emulator import setpoints, streams, wire
 from autopilot_emulator.autopilot import Autopilot
 from autopilot_emulator.commander import Commander
+from autopilot_emulator.link import (
+    COMPID,
+    PROFILES,
+    SENSOR_RATES_HZ,
+    STREAM_NAMES,
+    Link,
+    stream_interval_us,
+)
 from autopilot_emulator.messages import (
     ACCEPTED,
     DENIED,
@@ -46,62 +54,11 @@ from autopilot_emulator.tlog import TlogWriter
 from sim_bridge.battery import AMP_SECONDS_PER_MAH
 from sim_bridge.frames import quat_from_euler, wrap_pi
 
-COMPID = mavlink.MAV_COMP_ID_AUTOPILOT1
-"""Component id of the autopilot (PX4: MAV_COMP_ID_AUTOPILOT1)."""
-
 # PX4 SITL ports [PX4 rcS / px4-rc.mavlink].
 PORT_ONBOARD = 14540
 """Offboard API (MAVSDK, companion) link: PX4 SITL sends to this port."""
 PORT_GCS = 14550
 """Ground-station link: PX4 SITL sends to this port."""
-
-HEARTBEAT_HZ = 1.0
-"""HEARTBEAT rate, Hz (fixed in PX4, SET_MESSAGE_INTERVAL cannot change it)."""
-
-# Default stream rates in Hz [PX4 mavlink_main.cpp, configure_streams_to_default, PX4_NOTES].
-GCS_RATES_HZ: dict[str, float] = {
-    "HEARTBEAT": HEARTBEAT_HZ,
-    "SYS_STATUS": 1.0,
-    "EXTENDED_SYS_STATE": 1.0,
-    "ATTITUDE": 15.0,
-    "ATTITUDE_QUATERNION": 10.0,
-    "LOCAL_POSITION_NED": 1.0,
-    "GLOBAL_POSITION_INT": 5.0,
-    "GPS_RAW_INT": 5.0,
-    "HOME_POSITION": 0.5,
-    "VFR_HUD": 4.0,
-    "BATTERY_STATUS": 0.5,
-}
-ONBOARD_RATES_HZ: dict[str, float] = {
-    "HEARTBEAT": HEARTBEAT_HZ,
-    "SYS_STATUS": 5.0,
-    "EXTENDED_SYS_STATE": 5.0,
-    "ATTITUDE": 100.0,
-    "ATTITUDE_QUATERNION": 50.0,
-    "LOCAL_POSITION_NED": 30.0,
-    "GLOBAL_POSITION_INT": 50.0,
-    "GPS_RAW_INT": 5.0,
-    "HOME_POSITION": 0.5,
-    "VFR_HUD": 10.0,
-    "BATTERY_STATUS": 0.5,
-}
-SENSOR_RATES_HZ: dict[str, dict[str, float]] = {
-    "gcs": {"ESTIMATOR_STATUS": 1.0, "SCALED_PRESSURE": 1.0},
-    "onboard": {"ESTIMATOR_STATUS": 1.0, "SCALED_PRESSURE": 4.0, "HIGHRES_IMU": 50.0},
-}
-"""Streams added on a vehicle that flies on sensors (PX4 mavlink_main.cpp's normal and onboard
-sets). On truth they are served on request only."""
-QUIET_RATES_HZ: dict[str, float] = {"HEARTBEAT": HEARTBEAT_HZ}
-"""Training links: only the heartbeat streams; the client asks for what it needs."""
-PROFILES: dict[str, dict[str, float]] = {
-    "gcs": GCS_RATES_HZ | streams.STREAM_RATES_HZ["gcs"],
-    "gcs_sitl": GCS_RATES_HZ | streams.STREAM_RATES_HZ["gcs"] | streams.GCS_SITL_RATES_HZ,
-    "onboard": ONBOARD_RATES_HZ | streams.STREAM_RATES_HZ["onboard"],
-    "onboard_low_bandwidth": streams.ONBOARD_LOW_BANDWIDTH_RATES_HZ
-    | streams.STREAM_RATES_HZ["onboard_low_bandwidth"],
-    "quiet": QUIET_RATES_HZ}
-"""Link profiles (PX4's MAV_x_MODE): ``gcs`` Normal, ``gcs_sitl`` Normal with the rates PX4
-SITL raises on its GCS link, ``onboard``, ``onboard_low_bandwidth``; ``quiet`` is ours."""
 
 # BATTERY_STATUS / SYS_STATUS report the power module (the simulated pack, sim_bridge/battery.py).
 BATTERY_STATUS_CELLS = 10
@@ -172,27 +129,6 @@ _SENSOR_BITS = {
 HEALTH_EXTRA = _S.MAV_SYS_STATUS_GEOFENCE
 """Health bits reported without the sensor being present: the geofence, healthy unless
 breached (MAVProxy's fence module reads a missing health bit as a breach)."""
-
-_STREAM_IDS = {
-    "HEARTBEAT": mavlink.MAVLINK_MSG_ID_HEARTBEAT,
-    "SYS_STATUS": mavlink.MAVLINK_MSG_ID_SYS_STATUS,
-    "EXTENDED_SYS_STATE": mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE,
-    "ATTITUDE": mavlink.MAVLINK_MSG_ID_ATTITUDE,
-    "ATTITUDE_QUATERNION": mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION,
-    "LOCAL_POSITION_NED": mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
-    "GLOBAL_POSITION_INT": mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
-    "GPS_RAW_INT": mavlink.MAVLINK_MSG_ID_GPS_RAW_INT,
-    "HOME_POSITION": mavlink.MAVLINK_MSG_ID_HOME_POSITION,
-    "VFR_HUD": mavlink.MAVLINK_MSG_ID_VFR_HUD,
-    "BATTERY_STATUS": mavlink.MAVLINK_MSG_ID_BATTERY_STATUS,
-    "ESTIMATOR_STATUS": mavlink.MAVLINK_MSG_ID_ESTIMATOR_STATUS,
-    "HIGHRES_IMU": mavlink.MAVLINK_MSG_ID_HIGHRES_IMU,
-    "SCALED_PRESSURE": mavlink.MAVLINK_MSG_ID_SCALED_PRESSURE,
-} | streams.STREAM_IDS
-_STREAM_NAMES = {v: k for k, v in _STREAM_IDS.items()}
-STREAM_IDS: dict[str, int] = dict(_STREAM_IDS)
-"""Every stream a link schedules, by name: its message id (some are of MAVLink's development
-dialect, as in PX4)."""
 
 _CMD_SET_MESSAGE_INTERVAL = mavlink.MAV_CMD_SET_MESSAGE_INTERVAL
 _CMD_REQUEST_MESSAGE = mavlink.MAV_CMD_REQUEST_MESSAGE
@@ -335,63 +271,6 @@ class StateSource(Protocol):
     def read_position_velocity(self) -> tuple[float, float, float, float, float, float]: ...
 
 
-# -- per-link state ----------------------------------------------------------------------------
-class _Sink:
-    """The file object pymavlink's ``MAVLink.send`` writes to: transport + tlog."""
-
-    def __init__(self, link: Link) -> None:
-        self.link = link
-
-    def write(self, buf: bytes) -> None:
-        link = self.link
-        link.transport.write(buf)
-        if link.tlog is not None:
-            link.tlog.record(link.now, buf)
-
-
-@dataclass
-class LinkStats:
-    received: int = 0
-    sent: int = 0
-
-
-class Link:
-    """One transport of an endpoint: codec, stream schedule, statistics."""
-
-    def __init__(self, transport: Transport, sysid: int, profile: str = "gcs",
-                 tlog: TlogWriter | None = None, name: str = "") -> None:
-        if profile not in PROFILES:
-            raise ValueError(f"link profile {profile!r}: expected one of {sorted(PROFILES)}")
-        self.transport = transport
-        self.profile = profile
-        self.name = name or profile
-        self.tlog = tlog
-        self.now = 0.0
-        self.codec = mavlink.MAVLink(_Sink(self), srcSystem=sysid, srcComponent=COMPID)
-        self.codec.robust_parsing = True
-        self.defaults_us = {k: _interval_us(hz) for k, hz in PROFILES[profile].items()}
-        self.interval_us: dict[str, int] = dict(self.defaults_us)
-        self.next_due_us: dict[str, int] = {k: 0 for k in _STREAM_IDS}
-        self.stats = LinkStats()
-        self.gcs_sysids: set[int] = set()
-
-    def set_interval(self, name: str, interval_us: int, now_us: int) -> None:
-        self.interval_us[name] = interval_us
-        self.next_due_us[name] = now_us
-
-    def reset_parser(self) -> None:
-        """Drop a partial frame left at the end of a datagram (a truncated frame)."""
-        codec = self.codec
-        codec.buf = bytearray()
-        codec.buf_index = 0
-        codec.expected_length = mavlink.HEADER_LEN_V1 + 2
-
-
-def _interval_us(hz: float) -> int:
-    """Stream interval in microseconds; -1 for a stream that is off."""
-    return int(round(1e6 / hz)) if hz > 0 else -1
-
-
 @dataclass
 class RejectCounters:
     """Bad input by cause; ``total`` is their sum."""
@@ -480,7 +359,7 @@ class Endpoint:
         link = Link(transport, self.sysid, profile, self.tlog, name)
         if self.autopilot.sensors is not None:
             for stream, hz in SENSOR_RATES_HZ.get(profile, {}).items():
-                link.set_interval(stream, _interval_us(hz), 0)
+                link.set_interval(stream, stream_interval_us(hz), 0)
         if self.signing_key is not None:
             self._sign(link)
         self.links.append(link)
@@ -704,7 +583,7 @@ class Endpoint:
                               now: float) -> Result:
         if not (math.isfinite(msg_id) and math.isfinite(interval)):
             return self._reject(DENIED, "SET_MESSAGE_INTERVAL: NaN parameter")
-        name = _STREAM_NAMES.get(int(msg_id))
+        name = STREAM_NAMES.get(int(msg_id))
         if name is None:
             return self._reject(UNSUPPORTED, f"SET_MESSAGE_INTERVAL: msg {int(msg_id)} "
                                 "is not a stream")
@@ -735,7 +614,7 @@ class Endpoint:
             return Result(ACCEPTED)
         if mid == streams.dev.MAVLINK_MSG_ID_AVAILABLE_MODES:
             return self._request_available_modes(link, param2)
-        name = _STREAM_NAMES.get(mid)
+        name = STREAM_NAMES.get(mid)
         if name is None:
             return self._reject(UNSUPPORTED, f"REQUEST_MESSAGE: msg {mid} not available")
         msg = self._build(link, name, now)

@@ -25,8 +25,8 @@ from typing import Any
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
+from autopilot_emulator.link import COMPID
 from autopilot_emulator.mavlink_endpoint import (
-    COMPID,
     Endpoint,
     MemoryLink,
     UdpTransport,

@@ -9,11 +9,10 @@ import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
+from autopilot_emulator.link import GCS_RATES_HZ, ONBOARD_RATES_HZ
 from autopilot_emulator.mavlink_client import MavClient
 from autopilot_emulator.mavlink_endpoint import (
     CAPABILITIES,
-    GCS_RATES_HZ,
-    ONBOARD_RATES_HZ,
     MemoryLink,
     UdpTransport,
     profile_for_url,

@@ -15,9 +15,8 @@ from pymavlink.dialects.v20 import common as mavlink
 from pymavlink.dialects.v20 import development as dev
 
 from autopilot_emulator import streams
+from autopilot_emulator.link import PROFILES, STREAM_IDS
 from autopilot_emulator.mavlink_endpoint import (
-    PROFILES,
-    STREAM_IDS,
     UdpTransport,
     profile_for_url,
 )
