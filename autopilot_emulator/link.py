@@ -18,7 +18,7 @@ from autopilot_emulator import streams
 from autopilot_emulator.tlog import TlogWriter
 
 if TYPE_CHECKING:
-    from autopilot_emulator.mavlink_endpoint import Transport
+    from autopilot_emulator.transports import Transport
 
 COMPID = mavlink.MAV_COMP_ID_AUTOPILOT1
 """Component id of the autopilot (PX4: MAV_COMP_ID_AUTOPILOT1)."""

@@ -10,8 +10,8 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from autopilot_emulator import wire
 from autopilot_emulator.link import COMPID
-from autopilot_emulator.mavlink_endpoint import Transport
 from autopilot_emulator.messages import PositionTarget
+from autopilot_emulator.transports import Transport
 
 GCS_SYSID = 255
 """QGroundControl's default system id."""

@@ -37,8 +37,8 @@ import numpy as np
 from agents.replay import Transitions
 from autopilot_emulator.commander import hover_throttle_stick
 from autopilot_emulator.link import COMPID
-from autopilot_emulator.mavlink_endpoint import MemoryLink
 from autopilot_emulator.messages import FRAME_BODY_NED, IGNORE_YAW, NavState
+from autopilot_emulator.transports import MemoryLink
 from scenarios.presets import resolve
 from sim_bridge.bridge import SimLoop, open_tlog, parse_scenario_tag
 from sim_bridge.camera import depth_to_nearness

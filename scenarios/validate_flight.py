@@ -24,8 +24,9 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
 from autopilot_emulator.mavlink_client import MavClient
-from autopilot_emulator.mavlink_endpoint import Endpoint, MemoryLink
+from autopilot_emulator.mavlink_endpoint import Endpoint
 from autopilot_emulator.messages import PositionTarget
+from autopilot_emulator.transports import MemoryLink
 from sim_bridge.airframe import AirframeConfig, F450Airframe
 from sim_bridge.frames import wrap_pi
 from sim_bridge.lockstep import LockstepSim, Vehicle

@@ -26,8 +26,8 @@ import sys
 import time
 
 from autopilot_emulator.mavlink_client import MavClient
-from autopilot_emulator.mavlink_endpoint import MemoryLink
 from autopilot_emulator.messages import PositionTarget
+from autopilot_emulator.transports import MemoryLink
 from sim_bridge.bridge import SimLoop, build_scenario
 
 SNAPSHOT = ("HEARTBEAT", "EXTENDED_SYS_STATE", "LOCAL_POSITION_NED", "ATTITUDE_QUATERNION")

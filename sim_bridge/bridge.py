@@ -26,13 +26,9 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from autopilot_emulator.link import COMPID
-from autopilot_emulator.mavlink_endpoint import (
-    Endpoint,
-    MemoryLink,
-    UdpTransport,
-    profile_for_url,
-)
+from autopilot_emulator.mavlink_endpoint import Endpoint
 from autopilot_emulator.tlog import TlogWriter, read_records
+from autopilot_emulator.transports import MemoryLink, UdpTransport, profile_for_url
 from sim_bridge.airframe import AirframeConfig
 from sim_bridge.camera import depth_to_nearness
 from sim_bridge.frames import wrap_pi

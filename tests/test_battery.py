@@ -319,7 +319,7 @@ def test_critical_battery_over_mavlink_statustext_mode_and_charge_state() -> Non
     from pymavlink import mavutil
 
     from autopilot_emulator.mavlink_client import MavClient
-    from autopilot_emulator.mavlink_endpoint import MemoryLink
+    from autopilot_emulator.transports import MemoryLink
     from sim_bridge.bridge import SimLoop
     from tests.mavlink_helpers import texts
 

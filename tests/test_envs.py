@@ -448,7 +448,7 @@ def test_compiled_ticks_and_quiet_stretches_change_nothing(monkeypatch):
 
 def test_endpoint_idle_only_when_a_poll_would_do_nothing():
     from autopilot_emulator.mavlink_client import MavClient
-    from autopilot_emulator.mavlink_endpoint import MemoryLink
+    from autopilot_emulator.transports import MemoryLink
     from sim_bridge.bridge import SimLoop, build_scenario
 
     loop = SimLoop(build_scenario("hover"))

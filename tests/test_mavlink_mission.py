@@ -718,7 +718,7 @@ def test_mission_behaviour_errors_name_the_key(drone: dict[str, Any], message: s
 
 def test_patrol_preset_learner_downloads_and_flies_its_mission_target_patrols() -> None:
     from autopilot_emulator.mavlink_client import MavClient
-    from autopilot_emulator.mavlink_endpoint import MemoryLink
+    from autopilot_emulator.transports import MemoryLink
     from scenarios.presets import resolve
     from sim_bridge.bridge import SimLoop
     from sim_bridge.scenario_sim import ScenarioSim

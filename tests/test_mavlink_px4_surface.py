@@ -16,11 +16,8 @@ from pymavlink.dialects.v20 import development as dev
 
 from autopilot_emulator import streams
 from autopilot_emulator.link import PROFILES, STREAM_IDS
-from autopilot_emulator.mavlink_endpoint import (
-    UdpTransport,
-    profile_for_url,
-)
 from autopilot_emulator.messages import FORCE_MAGIC, NavState
+from autopilot_emulator.transports import UdpTransport, profile_for_url
 from sim_bridge.frames import quat_from_euler
 from tests.mavlink_helpers import ARM, Rig, of_type, texts
 

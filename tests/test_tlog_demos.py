@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 
 from autopilot_emulator.mavlink_client import MavClient
-from autopilot_emulator.mavlink_endpoint import MemoryLink
 from autopilot_emulator.messages import MAIN_POSCTL
+from autopilot_emulator.transports import MemoryLink
 from scenarios.presets import resolve
 from scenarios.tlog_demos import classify_sticks, tlog_demonstrations
 from sim_bridge.bridge import Bridge, BridgeConfig

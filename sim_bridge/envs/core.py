@@ -22,8 +22,9 @@ from pymavlink.dialects.v20 import common as mavlink
 from autopilot_emulator.commander import VehicleEstimate
 from autopilot_emulator.link import STREAM_IDS
 from autopilot_emulator.mavlink_client import MavClient
-from autopilot_emulator.mavlink_endpoint import Endpoint, MemoryLink
+from autopilot_emulator.mavlink_endpoint import Endpoint
 from autopilot_emulator.messages import MAIN_OFFBOARD, PositionTarget
+from autopilot_emulator.transports import MemoryLink
 from sim_bridge.camera import Frame
 from sim_bridge.envs.observations import track_angles
 from sim_bridge.events import Event

@@ -30,9 +30,10 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from autopilot_emulator.mavlink_client import MavClient
-from autopilot_emulator.mavlink_endpoint import Endpoint, MemoryLink
+from autopilot_emulator.mavlink_endpoint import Endpoint
 from autopilot_emulator.messages import PositionTarget
 from autopilot_emulator.tlog import TlogWriter
+from autopilot_emulator.transports import MemoryLink
 from sim_bridge.bridge import SimLoop, build_scenario
 
 HERE = Path(__file__).resolve().parent
