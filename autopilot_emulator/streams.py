@@ -17,6 +17,7 @@ from typing import TYPE_CHECKING, Any
 from pymavlink.dialects.v20 import common as mavlink
 from pymavlink.dialects.v20 import development as dev
 
+from autopilot_emulator import telemetry
 from autopilot_emulator.messages import (
     FRAME_BODY_NED,
     IGNORE_AX,
@@ -142,7 +143,7 @@ def available_modes(ep: Endpoint, codec: Any, index: int) -> Any:
 def _altitude(ep: Endpoint, codec: Any, now: float) -> Any:
     n, e, d = ep.state.read_position_velocity()[:3]
     origin = ep.commander.origin
-    home_down = ep._home_down()
+    home_down = telemetry.home_down(ep)
     amsl = origin.alt_m - d
     return codec.altitude_encode(_us(now), amsl, amsl, home_down - d, -d, NAN, NAN)
 

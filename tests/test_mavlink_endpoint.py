@@ -11,8 +11,8 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from autopilot_emulator.link import GCS_RATES_HZ, ONBOARD_RATES_HZ
 from autopilot_emulator.mavlink_client import MavClient
-from autopilot_emulator.mavlink_endpoint import CAPABILITIES
 from autopilot_emulator.messages import NavState, PositionTarget
+from autopilot_emulator.telemetry import CAPABILITIES
 from autopilot_emulator.transports import MemoryLink, UdpTransport, profile_for_url
 from tests.mavlink_helpers import ARM, Rig, counts, modes, of_type, texts
 
