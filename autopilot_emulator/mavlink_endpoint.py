@@ -18,9 +18,7 @@ from __future__ import annotations
 
 import math
 import struct
-from collections import deque
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 from pymavlink.dialects.v20 import common as mavlink
@@ -48,16 +46,11 @@ from autopilot_emulator.messages import (
 )
 from autopilot_emulator.mission_protocol import MISSION_MESSAGE_IDS, MissionProtocol
 from autopilot_emulator.params import INT32, ParameterError
+from autopilot_emulator.statustext import RejectCounters, StatusTextQueue, bad_data_cause
 from autopilot_emulator.telemetry import time_us
 from autopilot_emulator.tlog import TlogWriter
 from autopilot_emulator.transports import Transport
 
-STATUSTEXT_MAX_PER_S = 10
-"""STATUSTEXT messages sent per second at most; the rest are counted and summarised."""
-STATUSTEXT_QUEUE_MAX = 100
-"""STATUSTEXT messages waiting at most; older ones are dropped (and counted) beyond this."""
-REJECT_REPORT_PERIOD_S = 1.0
-"""Bad-input summaries (STATUSTEXT) go out at most this often."""
 MAX_CHUNKS_PER_POLL = 1024
 """Datagrams read per link per poll at most, so a flood cannot stall the simulation (at the
 50 Hz poll of ``SimLoop`` that is 51,200 datagrams/s per link)."""
@@ -75,32 +68,6 @@ class StateSource(Protocol):
     def read_rates(self) -> tuple[float, float, float]: ...
     def read_euler(self) -> tuple[float, float, float]: ...
     def read_position_velocity(self) -> tuple[float, float, float, float, float, float]: ...
-
-
-@dataclass
-class RejectCounters:
-    """Bad input by cause; ``total`` is their sum."""
-
-    counts: dict[str, int] = field(default_factory=dict)
-    total: int = 0
-    reported_total: int = 0
-
-    def add(self, cause: str, n: int = 1) -> None:
-        self.counts[cause] = self.counts.get(cause, 0) + n
-        self.total += n
-
-
-def _bad_data_cause(reason: str) -> str:
-    r = reason.lower()
-    if "crc" in r:
-        return "bad_crc"
-    if "prefix" in r:
-        return "bad_prefix"
-    if "signature" in r:
-        return "bad_signature"
-    if "length" in r:
-        return "bad_length"
-    return "malformed"
 
 
 # -- the endpoint -------------------------------------------------------------------------------
@@ -127,12 +94,8 @@ class Endpoint:
         self.acks: dict[str, int] = {}
         self.handled: dict[str, int] = {}
         self.signing_key: bytes | None = None
-        self._statustext: deque[tuple[int, str]] = deque()
-        self._st_window_start = -math.inf
-        self._st_sent_in_window = 0
-        self._st_suppressed = 0
-        self._st_id = 0
-        self._last_reject_report = -math.inf
+        self.statustext = StatusTextQueue(self.rejected)
+        """STATUSTEXT waiting to go out (statustext.py)."""
         self._param_names = self.params.names()
         self._param_index = {n: i for i, n in enumerate(self._param_names)}
         self._next_due_any_us = 0
@@ -208,7 +171,7 @@ class Endpoint:
             data = links[0].transport.read()
             if not data:
                 rej = self.rejected
-                if self.commander.statustext or self._statustext or \
+                if self.commander.statustext or self.statustext.queue or \
                         rej.total != rej.reported_total:
                     self._drain_statustext(now)
                 return 0
@@ -231,7 +194,7 @@ class Endpoint:
                 if not data:
                     break
         rej = self.rejected
-        if self.commander.statustext or self._statustext or rej.total != rej.reported_total:
+        if self.commander.statustext or self.statustext.queue or rej.total != rej.reported_total:
             self._drain_statustext(now)
         return handled
 
@@ -245,7 +208,7 @@ class Endpoint:
         if self.mission.busy:
             return False
         rej = self.rejected
-        return not (self.commander.statustext or self._statustext
+        return not (self.commander.statustext or self.statustext.queue
                     or rej.total != rej.reported_total)
 
     def _receive(self, link: Link, data: bytes, now: float) -> int:
@@ -267,7 +230,7 @@ class Endpoint:
         for msg in msgs:
             mid = msg.get_msgId()
             if mid == mavlink.MAVLINK_MSG_ID_BAD_DATA:
-                self.rejected.add(_bad_data_cause(str(msg.reason)))
+                self.rejected.add(bad_data_cause(str(msg.reason)))
                 continue
             if mid == mavlink.MAVLINK_MSG_ID_UNKNOWN:  # not in the dialect: CRC unverifiable
                 self.rejected.add("unknown_id")
@@ -549,56 +512,14 @@ class Endpoint:
         link.stats.sent += 1
 
     def _say(self, severity: int, text: str) -> None:
-        self._statustext.append((severity, text))
+        self.statustext.queue.append((severity, text))
 
     def announce(self, text: str, severity: int = mavlink.MAV_SEVERITY_INFO) -> None:
         """Queue a STATUSTEXT (sent on every link at the next poll or telemetry call)."""
         self._say(severity, text)
 
     def _drain_statustext(self, now: float) -> None:
-        """Commander and endpoint STATUSTEXT out on every link, at most STATUSTEXT_MAX_PER_S."""
-        pending = self.commander.statustext
-        rej = self.rejected
-        if not pending and not self._statustext and rej.total == rej.reported_total:
-            return  # the common case, kept cheap: this runs at every poll
-        if pending:
-            self._statustext.extend(pending)
-            pending.clear()
-        if rej.total != rej.reported_total and now - self._last_reject_report \
-                >= REJECT_REPORT_PERIOD_S:
-            self._last_reject_report = now
-            new = rej.total - rej.reported_total
-            rej.reported_total = rej.total
-            worst = max(rej.counts.items(), key=lambda kv: kv[1])
-            self._statustext.appendleft(  # first in line: a flood must not hide it
-                (mavlink.MAV_SEVERITY_WARNING,
-                 f"Rejected {new} msgs ({rej.total} total, most {worst[0]})"))
-        queue = self._statustext
-        if not queue:
-            return
-        if now - self._st_window_start >= 1.0:
-            self._st_window_start = now
-            self._st_sent_in_window = 0
-            if self._st_suppressed:
-                queue.appendleft((mavlink.MAV_SEVERITY_WARNING,
-                                  f"{self._st_suppressed} statustexts dropped"))
-                self._st_suppressed = 0
-        while queue and self._st_sent_in_window < STATUSTEXT_MAX_PER_S:
-            severity, text = queue.popleft()
-            self._st_sent_in_window += 1
-            chunks = _statustext_chunks(text)
-            text_id = 0
-            if len(chunks) > 1:  # MAVLink 2 chunked STATUSTEXT: same id, chunk_seq 0, 1, ...
-                self._st_id = self._st_id % 65535 + 1
-                text_id = self._st_id
-            for link in self.links:
-                link.now = now
-                for seq, chunk in enumerate(chunks):
-                    self._send(link, link.codec.statustext_encode(severity, chunk, text_id,
-                                                                  seq))
-        while len(queue) > STATUSTEXT_QUEUE_MAX:  # a flood: keep the newest, count the rest
-            queue.popleft()
-            self._st_suppressed += 1
+        self.statustext.drain(now, self.commander.statustext, self.links, self._send)
 
     def send_telemetry(self, now: float) -> None:
         """Send every stream that is due at simulated time ``now`` on every link."""
@@ -666,24 +587,6 @@ class Endpoint:
 _INT_TYPES = (mavlink.MAV_PARAM_TYPE_INT32, mavlink.MAV_PARAM_TYPE_UINT32,
               mavlink.MAV_PARAM_TYPE_INT16, mavlink.MAV_PARAM_TYPE_UINT16,
               mavlink.MAV_PARAM_TYPE_INT8, mavlink.MAV_PARAM_TYPE_UINT8)
-
-
-STATUSTEXT_CHUNK = 50
-"""Bytes of text per STATUSTEXT message."""
-STATUSTEXT_MAX_BYTES = 200
-"""Longer texts (an exception's message, say) are cut here: four chunks at most."""
-
-
-def _statustext_chunks(text: str) -> list[bytes]:
-    """A text cut into STATUSTEXT chunks; a text filling its last chunk exactly gets an empty
-    terminating chunk (the receiver reassembles until a chunk shorter than 50 bytes)."""
-    raw = text.encode("utf-8", "replace")[:STATUSTEXT_MAX_BYTES]
-    if len(raw) <= STATUSTEXT_CHUNK:
-        return [raw]
-    chunks = [raw[i:i + STATUSTEXT_CHUNK] for i in range(0, len(raw), STATUSTEXT_CHUNK)]
-    if len(chunks[-1]) == STATUSTEXT_CHUNK:
-        chunks.append(b"")
-    return chunks
 
 
 INT32_MAX = 0x7FFFFFFF

@@ -360,13 +360,13 @@ def test_event_loop_equals_per_step_loop() -> None:
 
 
 def test_statustext_chunks() -> None:
-    from autopilot_emulator.mavlink_endpoint import _statustext_chunks
+    from autopilot_emulator.statustext import statustext_chunks
 
-    assert _statustext_chunks("short") == [b"short"]
-    assert _statustext_chunks("x" * 50) == [b"x" * 50]
-    assert _statustext_chunks("x" * 100) == [b"x" * 50, b"x" * 50, b""]
-    assert _statustext_chunks("y" * 120) == [b"y" * 50, b"y" * 50, b"y" * 20]
-    assert sum(map(len, _statustext_chunks("z" * 1000))) == 200
+    assert statustext_chunks("short") == [b"short"]
+    assert statustext_chunks("x" * 50) == [b"x" * 50]
+    assert statustext_chunks("x" * 100) == [b"x" * 50, b"x" * 50, b""]
+    assert statustext_chunks("y" * 120) == [b"y" * 50, b"y" * 50, b"y" * 20]
+    assert sum(map(len, statustext_chunks("z" * 1000))) == 200
 
 
 def test_snapshot_is_one_datagram_of_whole_frames_each_in_the_tlog(tmp_path) -> None:  # noqa: ANN001
