@@ -17,7 +17,6 @@ rate-limited STATUSTEXT messages.
 from __future__ import annotations
 
 import math
-import struct
 from collections.abc import Callable, Iterable
 from typing import Any, Protocol
 
@@ -45,7 +44,7 @@ from autopilot_emulator.messages import (
     Result,
 )
 from autopilot_emulator.mission_protocol import MISSION_MESSAGE_IDS, MissionProtocol
-from autopilot_emulator.params import INT32, ParameterError
+from autopilot_emulator.param_protocol import ParamProtocol
 from autopilot_emulator.statustext import RejectCounters, StatusTextQueue, bad_data_cause
 from autopilot_emulator.telemetry import time_us
 from autopilot_emulator.tlog import TlogWriter
@@ -96,8 +95,8 @@ class Endpoint:
         self.signing_key: bytes | None = None
         self.statustext = StatusTextQueue(self.rejected)
         """STATUSTEXT waiting to go out (statustext.py)."""
-        self._param_names = self.params.names()
-        self._param_index = {n: i for i, n in enumerate(self._param_names)}
+        self.param = ParamProtocol(self.params, self._send, self._reject, self._for_us)
+        """The parameter protocol (param_protocol.py)."""
         self._next_due_any_us = 0
         self.next_telemetry_s = 0.0
         """Simulated time of the next due stream: callers may skip send_telemetry before it."""
@@ -110,9 +109,9 @@ class Endpoint:
             mavlink.MAVLINK_MSG_ID_SET_POSITION_TARGET_GLOBAL_INT: self._on_global_target,
             mavlink.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET: self._on_attitude_target,
             mavlink.MAVLINK_MSG_ID_MANUAL_CONTROL: self._on_manual_control,
-            mavlink.MAVLINK_MSG_ID_PARAM_REQUEST_LIST: self._on_param_request_list,
-            mavlink.MAVLINK_MSG_ID_PARAM_REQUEST_READ: self._on_param_request_read,
-            mavlink.MAVLINK_MSG_ID_PARAM_SET: self._on_param_set,
+            mavlink.MAVLINK_MSG_ID_PARAM_REQUEST_LIST: self.param.on_request_list,
+            mavlink.MAVLINK_MSG_ID_PARAM_REQUEST_READ: self.param.on_request_read,
+            mavlink.MAVLINK_MSG_ID_PARAM_SET: self.param.on_set,
             mavlink.MAVLINK_MSG_ID_TIMESYNC: self._on_timesync,
             mavlink.MAVLINK_MSG_ID_PING: self._on_ping,
         }
@@ -377,9 +376,9 @@ class Endpoint:
             self._send(link, telemetry.autopilot_version(self, link.codec))
             return Result(ACCEPTED)
         if mid == mavlink.MAVLINK_MSG_ID_PARAM_VALUE:
-            if not math.isfinite(param2) or not 0 <= int(param2) < len(self._param_names):
+            if not math.isfinite(param2) or not 0 <= int(param2) < len(self.param.names):
                 return self._reject(DENIED, f"REQUEST_MESSAGE: no parameter {param2}")
-            self._send_param(link, self._param_names[int(param2)])
+            self.param.send_value(link, self.param.names[int(param2)])
             return Result(ACCEPTED)
         if mid == streams.dev.MAVLINK_MSG_ID_AVAILABLE_MODES:
             return self._request_available_modes(link, param2)
@@ -446,55 +445,6 @@ class Endpoint:
         mc = ManualControl(msg.x, msg.y, msg.z, msg.r, msg.buttons)
         if not self.commander.set_manual_control(mc, self._now).accepted:
             self.rejected.add("bad_manual_control")
-
-    # -- parameters ------------------------------------------------------------------------------
-    def _param_value(self, name: str) -> tuple[float, int]:
-        value = self.params[name]
-        if self.params.spec(name).kind == INT32:
-            return _int_bits_to_float(int(value)), mavlink.MAV_PARAM_TYPE_INT32
-        return value, mavlink.MAV_PARAM_TYPE_REAL32
-
-    def _send_param(self, link: Link, name: str) -> None:
-        value, ptype = self._param_value(name)
-        self._send(link, link.codec.param_value_encode(
-            name.encode(), value, ptype, len(self._param_names), self._param_index[name]))
-
-    def _on_param_request_list(self, link: Link, msg: Any) -> None:
-        if not self._for_us(msg.target_system, msg.target_component):
-            return
-        for name in self._param_names:
-            self._send_param(link, name)
-
-    def _on_param_request_read(self, link: Link, msg: Any) -> None:
-        if not self._for_us(msg.target_system, msg.target_component):
-            return
-        name = _param_id(msg.param_id)
-        if msg.param_index >= 0:
-            if msg.param_index >= len(self._param_names):
-                self._reject(DENIED, f"PARAM_REQUEST_READ: no index {msg.param_index}",
-                             "bad_param")
-                return
-            name = self._param_names[msg.param_index]
-        if name not in self._param_index:
-            self._reject(DENIED, f"PARAM_REQUEST_READ: unknown {name!r}", "bad_param")
-            return
-        self._send_param(link, name)
-
-    def _on_param_set(self, link: Link, msg: Any) -> None:
-        if not self._for_us(msg.target_system, msg.target_component):
-            return
-        name = _param_id(msg.param_id)
-        if name not in self._param_index:
-            self._reject(DENIED, f"PARAM_SET: unknown {name!r}", "bad_param")
-            return
-        value = float(msg.param_value)
-        if self.params.spec(name).kind == INT32 and msg.param_type in _INT_TYPES:
-            value = float(_float_bits_to_int(value))
-        try:
-            self.params.set(name, value)
-        except ParameterError as exc:
-            self._reject(DENIED, f"PARAM_SET {exc}", "bad_param")
-        self._send_param(link, name)  # PX4 answers with the value now in force
 
     # -- time -------------------------------------------------------------------------------------
     def _on_timesync(self, link: Link, msg: Any) -> None:
@@ -584,29 +534,9 @@ class Endpoint:
         return builder(self, link.codec, now)
 
 
-_INT_TYPES = (mavlink.MAV_PARAM_TYPE_INT32, mavlink.MAV_PARAM_TYPE_UINT32,
-              mavlink.MAV_PARAM_TYPE_INT16, mavlink.MAV_PARAM_TYPE_UINT16,
-              mavlink.MAV_PARAM_TYPE_INT8, mavlink.MAV_PARAM_TYPE_UINT8)
-
-
 INT32_MAX = 0x7FFFFFFF
 """COMMAND_INT x/y of an unset position."""
 
 
 def _deg_e7(v: int) -> float:
     return math.nan if v == INT32_MAX else v * 1e-7
-
-
-def _param_id(raw: Any) -> str:
-    if isinstance(raw, bytes):
-        raw = raw.decode("ascii", "replace")
-    return str(raw).rstrip("\x00")
-
-
-def _int_bits_to_float(value: int) -> float:
-    """PX4's bytewise encoding: an INT32's bits in PARAM_VALUE's float field."""
-    return float(struct.unpack("<f", struct.pack("<i", value))[0])
-
-
-def _float_bits_to_int(value: float) -> int:
-    return int(struct.unpack("<i", struct.pack("<f", value))[0])
