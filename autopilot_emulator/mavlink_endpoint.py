@@ -16,7 +16,6 @@ rate-limited STATUSTEXT messages.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable, Iterable
 from typing import Any, Protocol
 
@@ -24,22 +23,17 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from autopilot_emulator import setpoints, streams, telemetry, wire
 from autopilot_emulator.autopilot import Autopilot
+from autopilot_emulator.command_protocol import CommandProtocol
 from autopilot_emulator.commander import Commander
 from autopilot_emulator.link import (
     COMPID,
     SENSOR_RATES_HZ,
-    STREAM_NAMES,
     Link,
     stream_interval_us,
 )
 from autopilot_emulator.messages import (
-    ACCEPTED,
     DENIED,
-    FAILED,
-    UNSUPPORTED,
-    CommandLong,
     ManualControl,
-    NavState,
     PositionTarget,
     Result,
 )
@@ -53,11 +47,6 @@ from autopilot_emulator.transports import Transport
 MAX_CHUNKS_PER_POLL = 1024
 """Datagrams read per link per poll at most, so a flood cannot stall the simulation (at the
 50 Hz poll of ``SimLoop`` that is 51,200 datagrams/s per link)."""
-
-_CMD_SET_MESSAGE_INTERVAL = mavlink.MAV_CMD_SET_MESSAGE_INTERVAL
-_CMD_REQUEST_MESSAGE = mavlink.MAV_CMD_REQUEST_MESSAGE
-_CMD_REQUEST_CAPS = mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES
-_CMD_GET_HOME = mavlink.MAV_CMD_GET_HOME_POSITION
 
 
 # -- what the endpoint reads of its vehicle -------------------------------------------------
@@ -97,14 +86,16 @@ class Endpoint:
         """STATUSTEXT waiting to go out (statustext.py)."""
         self.param = ParamProtocol(self.params, self._send, self._reject, self._for_us)
         """The parameter protocol (param_protocol.py)."""
+        self.commands = CommandProtocol(self)
+        """The command protocol (command_protocol.py)."""
         self._next_due_any_us = 0
         self.next_telemetry_s = 0.0
         """Simulated time of the next due stream: callers may skip send_telemetry before it."""
         self._now = 0.0
         self._handlers: dict[int, Callable[[Link, Any], None]] = {
             mavlink.MAVLINK_MSG_ID_HEARTBEAT: self._on_heartbeat,
-            mavlink.MAVLINK_MSG_ID_COMMAND_LONG: self._on_command_long,
-            mavlink.MAVLINK_MSG_ID_COMMAND_INT: self._on_command_int,
+            mavlink.MAVLINK_MSG_ID_COMMAND_LONG: self.commands.on_command_long,
+            mavlink.MAVLINK_MSG_ID_COMMAND_INT: self.commands.on_command_int,
             mavlink.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED: self._on_position_target,
             mavlink.MAVLINK_MSG_ID_SET_POSITION_TARGET_GLOBAL_INT: self._on_global_target,
             mavlink.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET: self._on_attitude_target,
@@ -270,144 +261,12 @@ class Endpoint:
             self._say(mavlink.MAV_SEVERITY_INFO,
                       f"GCS {msg.get_srcSystem()} connected on {link.name} link")
 
-    # -- commands ----------------------------------------------------------------------------
-    def _on_command_long(self, link: Link, msg: Any) -> None:
-        if not self._for_us(msg.target_system, msg.target_component):
-            return
-        params = (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6,
-                  msg.param7)
-        cmd = CommandLong(msg.command, params, msg.get_srcSystem(), msg.get_srcComponent(),
-                          msg.confirmation)
-        self._command(link, cmd)
-
-    def _on_command_int(self, link: Link, msg: Any) -> None:
-        if not self._for_us(msg.target_system, msg.target_component):
-            return
-        # PX4: x/y are degE7 (INT32_MAX: unset); the frame tells how z is meant.
-        params = (msg.param1, msg.param2, msg.param3, msg.param4, _deg_e7(msg.x),
-                  _deg_e7(msg.y), msg.z)
-        cmd = CommandLong(msg.command, params, msg.get_srcSystem(), msg.get_srcComponent(),
-                          frame=msg.frame)
-        self._command(link, cmd)
-
-    def _command(self, link: Link, cmd: CommandLong) -> None:
-        now = self._now
-        c = cmd.command
-        if c == _CMD_SET_MESSAGE_INTERVAL:
-            res = self._set_message_interval(link, cmd.params[0], cmd.params[1], now)
-        elif c == _CMD_REQUEST_MESSAGE:
-            res = self._request_message(link, cmd.params[0], cmd.params[1], now)
-        elif c == _CMD_REQUEST_CAPS:
-            res = self._request_message(link, mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION, 0, now)
-        elif c == _CMD_GET_HOME:
-            res = self._request_message(link, mavlink.MAVLINK_MSG_ID_HOME_POSITION, 0, now)
-        elif c == mavlink.MAV_CMD_INJECT_FAILURE:
-            res = self._inject_failure(cmd)
-        elif c == streams.dev.MAV_CMD_DO_SET_STANDARD_MODE:
-            res = self._set_standard_mode(cmd.params[0], now)
-        else:
-            try:
-                res = self.commander.handle_command(cmd, now)
-            except Exception as exc:  # noqa: BLE001 - a command that breaks is still ACKed
-                self.rejected.add("handler_error")
-                res = Result(FAILED, f"command {c} failed: {exc}")
-        self._ack(link, cmd, res)
-
-    def _inject_failure(self, cmd: CommandLong) -> Result:
-        """MAV_CMD_INJECT_FAILURE: param1 unit, param2 type, param3 instance; PX4 honours it
-        only with SYS_FAILURE_EN = 1 and answers DENIED otherwise."""
-        from sim_bridge.faults import FaultError
-
-        if self.params["SYS_FAILURE_EN"] != 1:
-            self.rejected.add("failure_injection_disabled")
-            return self._reject(DENIED, "Failure injection denied: SYS_FAILURE_EN is 0")
-        p = cmd.params
-        if not all(math.isfinite(x) for x in p[:3]):
-            return self._reject(DENIED, "Failure injection: unit, type and instance must be set")
-        try:
-            done = self.faults.inject_mavlink(int(p[0]), int(p[1]), int(p[2]))
-        except FaultError as exc:
-            return self._reject(UNSUPPORTED, f"Failure injection: {exc}")
-        self._say(mavlink.MAV_SEVERITY_WARNING, f"Failure injected: {done}")
-        return Result(ACCEPTED)
-
-    def _ack(self, link: Link, cmd: CommandLong, res: Result) -> None:
-        name = mavlink.enums["MAV_RESULT"][res.result].name
-        self.acks[name] = self.acks.get(name, 0) + 1
-        if res.result in (DENIED, UNSUPPORTED):  # bad or unknown input, not a busy vehicle
-            self.rejected.add("bad_command")
-        wire.send(link.codec, link.codec.command_ack_encode(
-            cmd.command, res.result, 0, 0, cmd.source_system, cmd.source_component))
-        link.stats.sent += 1
-
     def _reject(self, result: int, reason: str, cause: str = "") -> Result:
         """Report a refusal; ``cause`` counts it (commands are counted at their ACK)."""
         self._say(mavlink.MAV_SEVERITY_WARNING, reason)
         if cause:
             self.rejected.add(cause)
         return Result(result, reason)
-
-    def _set_message_interval(self, link: Link, msg_id: float, interval: float,
-                              now: float) -> Result:
-        if not (math.isfinite(msg_id) and math.isfinite(interval)):
-            return self._reject(DENIED, "SET_MESSAGE_INTERVAL: NaN parameter")
-        name = STREAM_NAMES.get(int(msg_id))
-        if name is None:
-            return self._reject(UNSUPPORTED, f"SET_MESSAGE_INTERVAL: msg {int(msg_id)} "
-                                "is not a stream")
-        if name == "HEARTBEAT":
-            return self._reject(DENIED, "SET_MESSAGE_INTERVAL: HEARTBEAT rate is fixed")
-        if interval == 0:
-            us = link.defaults_us.get(name, -1)
-        elif interval < 0:
-            us = -1
-        else:
-            us = max(int(interval), 1000)  # at most 1 kHz
-        link.set_interval(name, us, time_us(now))
-        self._next_due_any_us = 0
-        self.next_telemetry_s = 0.0
-        return Result(ACCEPTED)
-
-    def _request_message(self, link: Link, msg_id: float, param2: float, now: float) -> Result:
-        if not math.isfinite(msg_id):
-            return self._reject(DENIED, "REQUEST_MESSAGE: message id is NaN")
-        mid = int(msg_id)
-        if mid == mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
-            self._send(link, telemetry.autopilot_version(self, link.codec))
-            return Result(ACCEPTED)
-        if mid == mavlink.MAVLINK_MSG_ID_PARAM_VALUE:
-            if not math.isfinite(param2) or not 0 <= int(param2) < len(self.param.names):
-                return self._reject(DENIED, f"REQUEST_MESSAGE: no parameter {param2}")
-            self.param.send_value(link, self.param.names[int(param2)])
-            return Result(ACCEPTED)
-        if mid == streams.dev.MAVLINK_MSG_ID_AVAILABLE_MODES:
-            return self._request_available_modes(link, param2)
-        name = STREAM_NAMES.get(mid)
-        if name is None:
-            return self._reject(UNSUPPORTED, f"REQUEST_MESSAGE: msg {mid} not available")
-        msg = self._build(link, name, now)
-        if msg is None:
-            return self._reject(DENIED, f"REQUEST_MESSAGE: {name} not available yet")
-        self._send(link, msg)
-        return Result(ACCEPTED)
-
-    def _request_available_modes(self, link: Link, index: float) -> Result:
-        """AVAILABLE_MODES: param2 0 for every mode (one message each), else mode 1..N."""
-        n = len(streams.AVAILABLE)
-        if not math.isfinite(index) or not 0 <= int(index) <= n:
-            return self._reject(DENIED, f"REQUEST_MESSAGE AVAILABLE_MODES: no mode {index} "
-                                f"(1..{n}, 0 for all)")
-        for i in range(1, n + 1) if int(index) == 0 else (int(index),):
-            self._send(link, streams.available_modes(self, link.codec, i))
-        return Result(ACCEPTED)
-
-    def _set_standard_mode(self, mode: float, now: float) -> Result:
-        """MAV_CMD_DO_SET_STANDARD_MODE: the PX4 mode of a MAV_STANDARD_MODE."""
-        state = streams.state_from_standard_mode(int(mode)) if math.isfinite(mode) else None
-        if state is None or state is NavState.ORBIT:
-            return self._reject(FAILED, f"DO_SET_STANDARD_MODE: standard mode {mode} not "
-                                "available")
-        return self.commander.set_mode(state, now)
 
     # -- setpoints -----------------------------------------------------------------------------
     def _on_attitude_target(self, link: Link, msg: Any) -> None:
@@ -532,11 +391,3 @@ class Endpoint:
         if builder is None:
             return streams.BUILDERS[name](self, link.codec, now)
         return builder(self, link.codec, now)
-
-
-INT32_MAX = 0x7FFFFFFF
-"""COMMAND_INT x/y of an unset position."""
-
-
-def _deg_e7(v: int) -> float:
-    return math.nan if v == INT32_MAX else v * 1e-7
