@@ -1,12 +1,17 @@
-"""The MAVLink endpoint of one autopilot: PX4's dialect over an injected transport.
+"""The MAVLink endpoint of one autopilot: PX4's dialect over injected transports.
 
 One ``Endpoint`` per vehicle (sysid from MAV_SYS_ID, compid 1). It owns one ``Link`` per
-transport; each link has its own pymavlink codec (sequence numbers, signing), its own stream
-rates (PX4's GCS or onboard profile) and answers on the link a request came in on. Transports
-are injected: ``UdpTransport`` (pymavlink ``mavutil`` udpin/udpout sockets, opened explicitly)
-or ``MemoryLink`` (the same encoded frames through two in-memory queues, for training and
-tests). The endpoint never reads a clock: the stepping code passes the simulation time to
-``poll(now)`` (decode and handle what arrived) and ``send_telemetry(now)`` (the streams due).
+transport (link.py: its own pymavlink codec, sequence numbers and signing, its own stream rates
+of PX4's GCS or onboard profile) and answers on the link a request came in on. Transports are
+injected (transports.py): ``UdpTransport`` or ``MemoryLink``. The endpoint never reads a clock:
+the stepping code passes the simulation time to ``poll(now)`` (decode and handle what arrived)
+and ``send_telemetry(now)`` (the streams due).
+
+This module wires the parts: it decodes what arrives and hands each message to its handler:
+commands (command_protocol.py), parameters (param_protocol.py), missions, geofence and rally
+points (mission_protocol.py), offboard setpoints and manual control (setpoints.py),
+heartbeats, TIMESYNC and PING; it schedules the streams of telemetry.py and streams.py on each
+link and sends what statustext.py queues.
 
 Every frame in and out can go to a ``TlogWriter``. Bad input (bad CRC, bad prefix, truncated
 frames, unknown ids, bad signatures, wrong target, NaN or out-of-range fields) never reaches
@@ -21,24 +26,15 @@ from typing import Any, Protocol
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from autopilot_emulator import setpoints, streams, telemetry, wire
+from autopilot_emulator import streams, telemetry, wire
 from autopilot_emulator.autopilot import Autopilot
 from autopilot_emulator.command_protocol import CommandProtocol
 from autopilot_emulator.commander import Commander
-from autopilot_emulator.link import (
-    COMPID,
-    SENSOR_RATES_HZ,
-    Link,
-    stream_interval_us,
-)
-from autopilot_emulator.messages import (
-    DENIED,
-    ManualControl,
-    PositionTarget,
-    Result,
-)
+from autopilot_emulator.link import COMPID, SENSOR_RATES_HZ, Link, stream_interval_us
+from autopilot_emulator.messages import Result
 from autopilot_emulator.mission_protocol import MISSION_MESSAGE_IDS, MissionProtocol
 from autopilot_emulator.param_protocol import ParamProtocol
+from autopilot_emulator.setpoints import SetpointReceiver
 from autopilot_emulator.statustext import RejectCounters, StatusTextQueue, bad_data_cause
 from autopilot_emulator.telemetry import time_us
 from autopilot_emulator.tlog import TlogWriter
@@ -49,7 +45,6 @@ MAX_CHUNKS_PER_POLL = 1024
 50 Hz poll of ``SimLoop`` that is 51,200 datagrams/s per link)."""
 
 
-# -- what the endpoint reads of its vehicle -------------------------------------------------
 class StateSource(Protocol):
     """The navigation truth telemetry is built from (an F450Airframe provides it)."""
 
@@ -58,7 +53,6 @@ class StateSource(Protocol):
     def read_position_velocity(self) -> tuple[float, float, float, float, float, float]: ...
 
 
-# -- the endpoint -------------------------------------------------------------------------------
 class Endpoint:
     """PX4-style MAVLink endpoint of one autopilot; sysid from MAV_SYS_ID, compid 1."""
 
@@ -88,6 +82,9 @@ class Endpoint:
         """The parameter protocol (param_protocol.py)."""
         self.commands = CommandProtocol(self)
         """The command protocol (command_protocol.py)."""
+        self.setpoints = SetpointReceiver(self.commander, self._for_us, self._reject,
+                                          self.rejected.add, lambda: self._now)
+        """Offboard setpoints and manual control (setpoints.py)."""
         self._next_due_any_us = 0
         self.next_telemetry_s = 0.0
         """Simulated time of the next due stream: callers may skip send_telemetry before it."""
@@ -96,10 +93,10 @@ class Endpoint:
             mavlink.MAVLINK_MSG_ID_HEARTBEAT: self._on_heartbeat,
             mavlink.MAVLINK_MSG_ID_COMMAND_LONG: self.commands.on_command_long,
             mavlink.MAVLINK_MSG_ID_COMMAND_INT: self.commands.on_command_int,
-            mavlink.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED: self._on_position_target,
-            mavlink.MAVLINK_MSG_ID_SET_POSITION_TARGET_GLOBAL_INT: self._on_global_target,
-            mavlink.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET: self._on_attitude_target,
-            mavlink.MAVLINK_MSG_ID_MANUAL_CONTROL: self._on_manual_control,
+            mavlink.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED: self.setpoints.on_position_target,
+            mavlink.MAVLINK_MSG_ID_SET_POSITION_TARGET_GLOBAL_INT: self.setpoints.on_global_target,
+            mavlink.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET: self.setpoints.on_attitude_target,
+            mavlink.MAVLINK_MSG_ID_MANUAL_CONTROL: self.setpoints.on_manual_control,
             mavlink.MAVLINK_MSG_ID_PARAM_REQUEST_LIST: self.param.on_request_list,
             mavlink.MAVLINK_MSG_ID_PARAM_REQUEST_READ: self.param.on_request_read,
             mavlink.MAVLINK_MSG_ID_PARAM_SET: self.param.on_set,
@@ -268,43 +265,6 @@ class Endpoint:
             self.rejected.add(cause)
         return Result(result, reason)
 
-    # -- setpoints -----------------------------------------------------------------------------
-    def _on_attitude_target(self, link: Link, msg: Any) -> None:
-        if not self._for_us(msg.target_system, msg.target_component):
-            return
-        target, reason = setpoints.attitude_target(msg)
-        if target is None:
-            self.commander.counters.setpoints_rejected += 1
-            self._reject(DENIED, f"SET_ATTITUDE_TARGET rejected: {reason}", "bad_setpoint")
-        elif not self.commander.set_attitude_target(target, self._now).accepted:
-            self.rejected.add("bad_setpoint")
-
-    def _on_global_target(self, link: Link, msg: Any) -> None:
-        if not self._for_us(msg.target_system, msg.target_component):
-            return
-        sp, reason = setpoints.global_position_target(msg, self.commander)
-        if sp is None:
-            self.commander.counters.setpoints_rejected += 1
-            self._reject(DENIED, f"Offboard setpoint rejected: {reason}", "bad_setpoint")
-        elif not self.commander.set_position_target(sp, self._now).accepted:
-            self.rejected.add("bad_setpoint")
-
-    def _on_position_target(self, link: Link, msg: Any) -> None:
-        if not self._for_us(msg.target_system, msg.target_component):
-            return
-        sp = PositionTarget(msg.coordinate_frame, msg.type_mask, msg.x, msg.y, msg.z,
-                            msg.vx, msg.vy, msg.vz, msg.afx, msg.afy, msg.afz, msg.yaw,
-                            msg.yaw_rate)
-        if not self.commander.set_position_target(sp, self._now).accepted:
-            self.rejected.add("bad_setpoint")
-
-    def _on_manual_control(self, link: Link, msg: Any) -> None:
-        if not self._for_us(msg.target):
-            return
-        mc = ManualControl(msg.x, msg.y, msg.z, msg.r, msg.buttons)
-        if not self.commander.set_manual_control(mc, self._now).accepted:
-            self.rejected.add("bad_manual_control")
-
     # -- time -------------------------------------------------------------------------------------
     def _on_timesync(self, link: Link, msg: Any) -> None:
         if msg.tc1 == 0:  # a request: answer with our (simulated) time in ns
@@ -391,3 +351,4 @@ class Endpoint:
         if builder is None:
             return streams.BUILDERS[name](self, link.codec, now)
         return builder(self, link.codec, now)
+

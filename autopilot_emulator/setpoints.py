@@ -1,6 +1,7 @@
-"""Offboard setpoint messages besides SET_POSITION_TARGET_LOCAL_NED, decoded as PX4's
-mavlink_receiver decodes them: SET_ATTITUDE_TARGET (MAVSDK attitude offboard) and
-SET_POSITION_TARGET_GLOBAL_INT (MAVSDK global-position offboard).
+"""Offboard setpoint and manual-control messages, decoded as PX4's mavlink_receiver decodes
+them and handed to the commander (``SetpointReceiver``, one per endpoint):
+SET_POSITION_TARGET_LOCAL_NED, SET_ATTITUDE_TARGET (MAVSDK attitude offboard),
+SET_POSITION_TARGET_GLOBAL_INT (MAVSDK global-position offboard) and MANUAL_CONTROL.
 
 A global target becomes a LOCAL_NED ``PositionTarget`` through the vehicle's local origin
 (PX4 projects it with its global/local reference), so it flies exactly as a local one (and on
@@ -10,17 +11,21 @@ the compiled OFFBOARD tick). Each decoder returns the setpoint or a reason it is
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink
 
 from autopilot_emulator.commander import AttitudeTarget, Commander
 from autopilot_emulator.messages import (
+    DENIED,
     FRAME_LOCAL_NED,
     IGNORE_PX,
     IGNORE_PY,
     IGNORE_PZ,
+    ManualControl,
     PositionTarget,
+    Result,
 )
 
 NAN = float("nan")
@@ -93,3 +98,55 @@ def global_position_target(msg: Any, cmd: Commander) -> tuple[PositionTarget | N
     sp = PositionTarget(FRAME_LOCAL_NED, m, x, y, z, msg.vx, msg.vy, msg.vz, msg.afx, msg.afy,
                         msg.afz, msg.yaw, msg.yaw_rate)
     return sp, ""
+
+
+class SetpointReceiver:
+    """SET_POSITION_TARGET_LOCAL_NED / _GLOBAL_INT, SET_ATTITUDE_TARGET and MANUAL_CONTROL of
+    one endpoint, handed to its commander. ``for_us(sysid, compid)`` checks (and counts) the
+    addressing, ``reject(result, reason, cause)`` reports a refusal, ``count(cause)`` counts
+    one the commander refused (it says why itself), ``clock()`` is the simulated time."""
+
+    def __init__(self, commander: Commander, for_us: Callable[..., bool],
+                 reject: Callable[[int, str, str], Result], count: Callable[[str], None],
+                 clock: Callable[[], float]) -> None:
+        self.commander = commander
+        self._for_us = for_us
+        self._reject = reject
+        self._count = count
+        self._clock = clock
+
+    def on_attitude_target(self, link: Any, msg: Any) -> None:
+        if not self._for_us(msg.target_system, msg.target_component):
+            return
+        target, reason = attitude_target(msg)
+        if target is None:
+            self.commander.counters.setpoints_rejected += 1
+            self._reject(DENIED, f"SET_ATTITUDE_TARGET rejected: {reason}", "bad_setpoint")
+        elif not self.commander.set_attitude_target(target, self._clock()).accepted:
+            self._count("bad_setpoint")
+
+    def on_global_target(self, link: Any, msg: Any) -> None:
+        if not self._for_us(msg.target_system, msg.target_component):
+            return
+        sp, reason = global_position_target(msg, self.commander)
+        if sp is None:
+            self.commander.counters.setpoints_rejected += 1
+            self._reject(DENIED, f"Offboard setpoint rejected: {reason}", "bad_setpoint")
+        elif not self.commander.set_position_target(sp, self._clock()).accepted:
+            self._count("bad_setpoint")
+
+    def on_position_target(self, link: Any, msg: Any) -> None:
+        if not self._for_us(msg.target_system, msg.target_component):
+            return
+        sp = PositionTarget(msg.coordinate_frame, msg.type_mask, msg.x, msg.y, msg.z,
+                            msg.vx, msg.vy, msg.vz, msg.afx, msg.afy, msg.afz, msg.yaw,
+                            msg.yaw_rate)
+        if not self.commander.set_position_target(sp, self._clock()).accepted:
+            self._count("bad_setpoint")
+
+    def on_manual_control(self, link: Any, msg: Any) -> None:
+        if not self._for_us(msg.target):
+            return
+        mc = ManualControl(msg.x, msg.y, msg.z, msg.r, msg.buttons)
+        if not self.commander.set_manual_control(mc, self._clock()).accepted:
+            self._count("bad_manual_control")

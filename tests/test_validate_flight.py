@@ -49,7 +49,7 @@ def test_commands_and_setpoints_reach_the_commander_only_over_mavlink(flown):
     val, callers = flown
     ep = val.client.endpoint
     assert set(callers["handle_command"]) == {"CommandProtocol._command"}
-    assert set(callers["set_position_target"]) == {"Endpoint._on_position_target"}
+    assert set(callers["set_position_target"]) == {"SetpointReceiver.on_position_target"}
     n_sp = ep.handled["SET_POSITION_TARGET_LOCAL_NED"]
     # Every setpoint decoded by the endpoint reached the commander, and was accepted.
     assert n_sp == len(callers["set_position_target"]) == \
