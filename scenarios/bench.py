@@ -43,8 +43,13 @@ PARTS = {
     "physics": ("airframe.py", "jsbsim", "_jsbsim", "_inner_loop"),
     "autopilot": ("autopilot.py", "control.py", "mixer.py", "commander.py", "lockstep.py",
                   "frames.py"),
-    "mavlink": ("mavlink_endpoint.py", "mavlink_client.py", "pymavlink", "mavlink.py",
-                "v20", "tlog.py"),
+    # The endpoint and the modules it wires (link.py alone would also match bench_link.py
+    # and the pilot station's link.py).
+    "mavlink": ("mavlink_endpoint.py", "autopilot_emulator/transports.py",
+                "autopilot_emulator/link.py", "command_protocol.py", "param_protocol.py",
+                "autopilot_emulator/setpoints.py", "autopilot_emulator/telemetry.py",
+                "statustext.py", "mavlink_client.py", "pymavlink", "mavlink.py", "v20",
+                "tlog.py"),
     "rendering": ("camera.py", "raster.py", "_raster", "open3d", "RaycastingScene"),
     "observation": ("observations.py", "cv2"),
     "reward": ("rewards.py",),
