@@ -323,9 +323,15 @@ def test_burst_and_bad_input_over_udp_keep_it_flying(tmp_path: Path) -> None:
         c.conn.mav.command_long_send(1, 1, mavlink.MAV_CMD_NAV_TAKEOFF, 0, *([math.nan] * 6),
                                      GeoOrigin().alt_m + 3.0)
         assert c.wait("COMMAND_ACK", 3.0, command=mavlink.MAV_CMD_NAV_TAKEOFF).result == 0
-        time.sleep(5.0)  # climb to 3 m and settle in LOITER
-        c.drain()
-        before = c.wait("LOCAL_POSITION_NED", 2.0)
+        # Climb to 3 m and settle in LOITER: waited for on the vehicle's own telemetry (a
+        # loaded machine's real-time bridge gets there later); 120 s only guards a hang.
+        before = None
+        deadline = time.monotonic() + 120.0
+        while time.monotonic() < deadline:
+            c.drain()
+            before = c.wait("LOCAL_POSITION_NED", 10.0)
+            if before is not None and abs(before.z + 3.0) < 0.1 and abs(before.vz) < 0.05:
+                break
         assert before is not None and abs(before.z + 3.0) < 0.3
         enc = mavlink.MAVLink(None, 200, 1)
         nan = math.nan
@@ -361,7 +367,7 @@ def test_burst_and_bad_input_over_udp_keep_it_flying(tmp_path: Path) -> None:
             assert ack is not None and ack.result == 0
             latencies.append(time.perf_counter() - t)
         c.drain()
-        after = c.wait("LOCAL_POSITION_NED", 2.0)
+        after = c.wait("LOCAL_POSITION_NED", 10.0)
         summary = b.stop()
     print(f"ACK latencies after the burst {latencies}, sent {sent}, rejected "
           f"{summary['rejected_total']}, handled {summary['handled']}")
