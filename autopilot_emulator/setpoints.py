@@ -115,25 +115,27 @@ class SetpointReceiver:
         self._count = count
         self._clock = clock
 
+    def _hand_over(self, decoded: Any, reason: str, what: str,
+                   submit: Callable[[Any, float], Any]) -> None:
+        """A decoded setpoint to the commander (``submit``), or its decoding's refusal."""
+        if decoded is None:
+            self.commander.counters.setpoints_rejected += 1
+            self._reject(DENIED, f"{what} rejected: {reason}", "bad_setpoint")
+        elif not submit(decoded, self._clock()).accepted:
+            self._count("bad_setpoint")
+
     def on_attitude_target(self, link: Any, msg: Any) -> None:
         if not self._for_us(msg.target_system, msg.target_component):
             return
         target, reason = attitude_target(msg)
-        if target is None:
-            self.commander.counters.setpoints_rejected += 1
-            self._reject(DENIED, f"SET_ATTITUDE_TARGET rejected: {reason}", "bad_setpoint")
-        elif not self.commander.set_attitude_target(target, self._clock()).accepted:
-            self._count("bad_setpoint")
+        self._hand_over(target, reason, "SET_ATTITUDE_TARGET",
+                        self.commander.set_attitude_target)
 
     def on_global_target(self, link: Any, msg: Any) -> None:
         if not self._for_us(msg.target_system, msg.target_component):
             return
         sp, reason = global_position_target(msg, self.commander)
-        if sp is None:
-            self.commander.counters.setpoints_rejected += 1
-            self._reject(DENIED, f"Offboard setpoint rejected: {reason}", "bad_setpoint")
-        elif not self.commander.set_position_target(sp, self._clock()).accepted:
-            self._count("bad_setpoint")
+        self._hand_over(sp, reason, "Offboard setpoint", self.commander.set_position_target)
 
     def on_position_target(self, link: Any, msg: Any) -> None:
         if not self._for_us(msg.target_system, msg.target_component):
