@@ -9,6 +9,7 @@ from collections.abc import Callable
 
 import numpy as np
 
+from autopilot_emulator.mavlink_endpoint import Endpoint
 from autopilot_emulator.mission import MISSION, plan_items
 from sim_bridge.airframe import AirframeConfig, F450Airframe
 from sim_bridge.camera import Frame, PinholeCamera, projected_box
@@ -84,12 +85,17 @@ class EventSchedule:
 
 
 class ScenarioSim:
-    """One scenario instance; learner is sysid 1, traffic 2, 3, ... in file order."""
+    """One scenario instance; learner is sysid 1, traffic 2, 3, ... in file order. Each traffic
+    vehicle has its MAVLink endpoint (``TrafficPilot.endpoint``), which its pilot flies it
+    through; the learner's endpoint is its user's (the env's, the bridge's)."""
 
     def __init__(self, scenario: Scenario, seed: int | None = None, physics_hz: float = 250.0,
-                 world: World | None = None, world_seed: int | None = None) -> None:
+                 world: World | None = None, world_seed: int | None = None,
+                 fly_traffic: bool = True) -> None:
         """``seed`` drives traffic and turbulence (default: the scenario's seed); the world
-        layout is the scenario's own (its seed) unless ``world`` or ``world_seed`` is given."""
+        layout is the scenario's own (its seed) unless ``world`` or ``world_seed`` is given.
+        ``fly_traffic`` False: the traffic pilots stay silent and their vehicles fly what
+        arrives at their endpoints (a replay feeds them their recorded commands)."""
         self.scenario = scenario
         self.seed = scenario.seed if seed is None else seed
         self.world = world if world is not None else scenario.build_world(world_seed)
@@ -109,22 +115,26 @@ class ScenarioSim:
         for i, spec in enumerate(scenario.drones):
             v = self.sim.add_vehicle(_config(spec, scenario, self.seed, i + 2), sysid=i + 2,
                                      airborne=spec.start[2] > 0)
-            self.traffic.append(TrafficPilot(v, spec, rngs[i]))
+            self.traffic.append(TrafficPilot(v, spec, rngs[i], Endpoint(v.autopilot,
+                                                                        v.airframe)))
             if spec.role == "target" and self.target is None:
                 self.target = v
         self.camera = PinholeCamera(scenario.camera)
         self.monitor = EventMonitor(self.world)
         self.schedule = EventSchedule(scenario, self.fault_injector,
                                       [v.airframe for v in self.sim.vehicles])
+        self._flying = list(self.traffic) if fly_traffic else []
+        """The pilots that fly (none with ``fly_traffic`` False)."""
 
     @classmethod
-    def for_episode(cls, scenario: Scenario, seed: int) -> ScenarioSim:
+    def for_episode(cls, scenario: Scenario, seed: int, fly_traffic: bool = True
+                    ) -> ScenarioSim:
         """The scenario's episode ``seed`` as the bridge runs it: its own world, the start
         drawn by its ``[env]`` table's settings from ``seed``, traffic seeded by ``seed``
         (replay and tlog conversion rebuild a recorded session with it)."""
         world = scenario.build_world()
         spec = episode_variant_from_env_table(scenario, world, np.random.default_rng(seed))
-        return cls(spec, seed=seed, world=world)
+        return cls(spec, seed=seed, world=world, fly_traffic=fly_traffic)
 
     @property
     def time_s(self) -> float:
@@ -136,7 +146,7 @@ class ScenarioSim:
 
     def step(self) -> None:
         now = self.sim.time_s
-        for pilot in self.traffic:
+        for pilot in self._flying:
             pilot.update(now)
         self.schedule.update(now)
         self.sim.step()
@@ -148,7 +158,7 @@ class ScenarioSim:
         ``LockstepSim.advance``)."""
         sim = self.sim
         dt = sim.dt
-        traffic: list[TrafficPilot | EventSchedule] = list(self.traffic)
+        traffic: list[TrafficPilot | EventSchedule] = list(self._flying)
         if self.schedule.pending:
             traffic.append(self.schedule)
         done = 0
