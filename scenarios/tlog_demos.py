@@ -40,7 +40,7 @@ from autopilot_emulator.link import COMPID
 from autopilot_emulator.messages import FRAME_BODY_NED, IGNORE_YAW, NavState
 from autopilot_emulator.transports import MemoryLink
 from scenarios.presets import resolve
-from sim_bridge.bridge import SimLoop, open_tlog, parse_scenario_tag
+from sim_bridge.bridge import SimLoop, decode_tlog, parse_scenario_tag, route_incoming
 from sim_bridge.camera import depth_to_nearness
 from sim_bridge.envs.core import EnvConfig
 from sim_bridge.envs.observations import Percept, counter3d_observation
@@ -78,16 +78,13 @@ def classify_sticks(x: float, z: float, r: float, z_hover: float = 500.0) -> int
 
 def tlog_demonstrations(path: str | Path, episode_id: int = -2_000_000) -> Transitions:
     """Counter3D transitions of the recorded session at ``path`` (see the module doc)."""
-    records, decoder, base = open_tlog(path)
-    name, seed, incoming = None, 0, []
-    for t_us, frame in records:
-        msg = decoder.decode(bytearray(frame))
+    decoded = decode_tlog(path)
+    name, seed = None, 0
+    for _, _, msg in decoded:
         if msg.get_srcSystem() == 1 and msg.get_srcComponent() == COMPID:
             tag = parse_scenario_tag(msg.text) if msg.get_type() == "STATUSTEXT" else None
             if tag is not None and name is None:
                 name, seed = tag[0], tag[1] or 0
-        else:
-            incoming.append((t_us - base, frame, msg))
     if name is None or name == "hover":
         raise ValueError(f"{path}: not a recording of an environment scenario ({name})")
     spec = resolve(name)
@@ -97,6 +94,9 @@ def tlog_demonstrations(path: str | Path, episode_id: int = -2_000_000) -> Trans
                          "sessions convert")
     ss = ScenarioSim.for_episode(spec, seed)
     loop = SimLoop(ss.sim, stepper=ss)
+    # The learner's input only: the traffic pilots fly again (as they did, to the bit).
+    incoming = route_incoming(decoded, {v.sysid for v in ss.vehicles},
+                              {p.sysid: p.vehicle.sysid for p in ss.traffic}, 1)[1]
     link = MemoryLink()
     loop.endpoint(1).add_link(link.vehicle, "quiet")
     cmd = ss.learner.autopilot.commander
@@ -112,7 +112,7 @@ def tlog_demonstrations(path: str | Path, episode_id: int = -2_000_000) -> Trans
     in_effect: int | None = None
     k = 0
     dist_prev = 0.0
-    end_us = records[-1][0] - base
+    end_us = decoded[-1][0]
     while ss.sim.time_s * 1e6 <= end_us:
         now_us = int(round(ss.sim.time_s * 1e6))
         arrived = []  # handled in this step: in effect from now on, i.e. in the next period

@@ -85,7 +85,18 @@ class SimLoop:
         self.stepper = stepper if stepper is not None else sim
         """What advances one physics step: the LockstepSim, or a ScenarioSim (which first
         lets its traffic pilots stream their setpoints)."""
-        self.endpoints = [Endpoint(v.autopilot, v.airframe, tlog) for v in sim.vehicles]
+        own = {p.endpoint.sysid: p.endpoint for p in stepper.traffic} \
+            if isinstance(stepper, ScenarioSim) else {}
+        self.endpoints: list[Endpoint] = []
+        """One per vehicle: a ScenarioSim's traffic endpoints (its pilots' links on them),
+        new ones for the others; every one writes to ``tlog``."""
+        for v in sim.vehicles:
+            ep = own.get(v.sysid)
+            if ep is None:
+                ep = Endpoint(v.autopilot, v.airframe, tlog)
+            elif tlog is not None:
+                _log_to(ep, tlog)
+            self.endpoints.append(ep)
         self.tlog = tlog
         self.poll_every = int(round(sim.physics_hz / sim.position_hz))
         """Physics steps per poll: the endpoints read their input at the position-loop rate,
@@ -163,6 +174,13 @@ class SimLoop:
             ep.close()
         if self.tlog is not None:
             self.tlog.close()
+
+
+def _log_to(ep: Endpoint, tlog: TlogWriter) -> None:
+    """Have an endpoint made without a tlog (a traffic pilot's) write every frame to it."""
+    ep.tlog = tlog
+    for link in ep.links:
+        link.tlog = tlog
 
 
 # -- the real-time bridge -------------------------------------------------------------------------
@@ -482,47 +500,71 @@ def parse_scenario_tag(text: str) -> tuple[str, int | None] | None:
     name, _, seed = text[len(SCENARIO_TAG):].partition(" seed=")
     return name, int(seed) if seed else None
 
-def _vehicle_sysid(decoder: Any, records: list[tuple[int, bytes]]) -> int:
-    """The sysid of the autopilot that wrote the log: its first HEARTBEAT from compid 1."""
-    for _, frame in records:
-        msg = decoder.decode(bytearray(frame))
-        if (msg.get_type() == "HEARTBEAT" and msg.get_srcComponent() == COMPID
-                and msg.autopilot == mavlink.MAV_AUTOPILOT_PX4):
-            return int(msg.get_srcSystem())
-    raise ValueError("tlog holds no autopilot HEARTBEAT")
+Decoded = list[tuple[int, bytes, Any]]
+"""A recorded session's frames: (simulated time in us, frame, decoded message)."""
+
+
+def decode_tlog(path: Path | str) -> Decoded:
+    """Every record of a .tlog decoded, with its simulated time (us from the first)."""
+    records, decoder, base_us = open_tlog(path)
+    return [(t_us - base_us, frame, decoder.decode(bytearray(frame)))
+            for t_us, frame in records]
+
+
+def _vehicle_sysid(decoded: Decoded) -> int:
+    """The sysid of the learner's autopilot: the lowest of the vehicles whose HEARTBEATs
+    (compid 1, PX4) the log holds (a scenario's learner is 1, its traffic 2, 3, ...)."""
+    found = {int(msg.get_srcSystem()) for _, _, msg in decoded
+             if msg.get_type() == "HEARTBEAT" and msg.get_srcComponent() == COMPID
+             and msg.autopilot == mavlink.MAV_AUTOPILOT_PX4}
+    if not found:
+        raise ValueError("tlog holds no autopilot HEARTBEAT")
+    return min(found)
+
+
+def route_incoming(decoded: Decoded, vehicles: set[int], stations: dict[int, int],
+                   learner: int) -> dict[int, Decoded]:
+    """The frames each vehicle's endpoint received, by vehicle sysid: what a traffic pilot
+    sent (its sysid a key of ``stations``, which maps it to its vehicle's) went to that
+    vehicle, everything else that no autopilot of ``vehicles`` sent to the ``learner``."""
+    out: dict[int, Decoded] = {learner: []}
+    for rec in decoded:
+        msg = rec[2]
+        src = int(msg.get_srcSystem())
+        if msg.get_srcComponent() == COMPID and src in vehicles:
+            continue  # a vehicle's own output
+        out.setdefault(stations.get(src, learner), []).append(rec)
+    return out
 
 
 def replay(path: Path | str, scenario: str | None = None,
            resolver: Callable[[str], Scenario] | None = None) -> dict[str, Any]:
-    """Re-simulate a recorded session: feed its incoming frames at their recorded times.
+    """Re-simulate a recorded session: feed its incoming frames at their recorded times, each
+    to the endpoint that received it (the learner's, or a traffic vehicle's: its pilot's
+    commands, the pilots themselves silent).
 
     Returns the figures, including ``max_position_deviation_m`` between each recorded
-    LOCAL_POSITION_NED and the re-simulated one at the same time (float32, as sent: the
-    position the autopilot navigates on, the estimate when it flies on sensors).
+    LOCAL_POSITION_NED of any vehicle and the re-simulated one at the same time (float32, as
+    sent: the position the autopilot navigates on, the estimate when it flies on sensors).
     """
-    records, decoder, base_us = open_tlog(path)
-    sysid = _vehicle_sysid(decoder, records)
-    incoming: list[tuple[int, bytes]] = []
-    recorded_pos: dict[int, list[tuple[float, float, float]]] = {}
+    decoded = decode_tlog(path)
+    if not decoded:
+        raise ValueError(f"{path}: empty tlog")
+    sysid = _vehicle_sysid(decoded)
     found_scenario = None
     found_seed: int | None = None
     found_sensors: str | None = None
-    for t_us, frame in records:
-        msg = decoder.decode(bytearray(frame))
-        if msg.get_srcSystem() == sysid and msg.get_srcComponent() == COMPID:
-            mtype = msg.get_type()
-            if mtype == "LOCAL_POSITION_NED":
-                recorded_pos.setdefault(msg.time_boot_ms, []).append((msg.x, msg.y, msg.z))
-            elif mtype == "STATUSTEXT":
-                tag = parse_scenario_tag(msg.text)
-                if tag is not None and found_scenario is None:
-                    found_scenario, found_seed = tag
-                elif msg.text.startswith(SENSORS_TAG) and found_sensors is None:
-                    found_sensors = msg.text[len(SENSORS_TAG):]
-        else:
-            incoming.append((t_us - base_us, frame))
+    for _, _, msg in decoded:
+        if msg.get_srcSystem() == sysid and msg.get_srcComponent() == COMPID \
+                and msg.get_type() == "STATUSTEXT":
+            tag = parse_scenario_tag(msg.text)
+            if tag is not None and found_scenario is None:
+                found_scenario, found_seed = tag
+            elif msg.text.startswith(SENSORS_TAG) and found_sensors is None:
+                found_sensors = msg.text[len(SENSORS_TAG):]
     name = scenario or found_scenario or "hover"
     sensors = None if found_sensors is None else sensor_profile(found_sensors)
+    stations: dict[int, int] = {}
     if name in SCENARIOS:
         sim = build_scenario(name, found_seed or 0, sensors)
         loop = SimLoop(sim)
@@ -532,33 +574,52 @@ def replay(path: Path | str, scenario: str | None = None,
         sc = resolver(name)
         if sensors is not None:
             sc = dataclasses.replace(sc, sensors=sensors)
-        ss = ScenarioSim.for_episode(sc, found_seed or 0)
+        ss = ScenarioSim.for_episode(sc, found_seed or 0, fly_traffic=False)
         sim = ss.sim
         loop = SimLoop(sim, stepper=ss)
-    ep = loop.endpoint(sysid)
-    link = MemoryLink()
-    ep.add_link(link.vehicle, "quiet")
-    nav = ep.state  # what LOCAL_POSITION_NED reports: the truth, or the estimate on sensors
-    end_us = records[-1][0] - base_us
-    idx = 0
-    worst = 0.0
+        stations = {p.sysid: p.vehicle.sysid for p in ss.traffic}
+    vehicles = {v.sysid for v in sim.vehicles}
+    routed = route_incoming(decoded, vehicles, stations, sysid)
+    recorded_pos: dict[tuple[int, int], list[tuple[float, float, float]]] = {}
+    for _, _, msg in decoded:
+        src = msg.get_srcSystem()
+        if src in vehicles and msg.get_srcComponent() == COMPID \
+                and msg.get_type() == "LOCAL_POSITION_NED":
+            recorded_pos.setdefault((src, msg.time_boot_ms), []).append((msg.x, msg.y, msg.z))
+    # One in-memory link per endpoint that received something, fed its frames in time order.
+    feeds: list[tuple[Any, Decoded]] = []
+    for vs, frames in routed.items():
+        link = MemoryLink()
+        loop.endpoint(vs).add_link(link.vehicle, "quiet")
+        feeds.append((link.client, frames))
+    # What LOCAL_POSITION_NED reports: the truth, or the estimate on sensors.
+    nav = {ep.sysid: ep.state for ep in loop.endpoints}
+    end_us = decoded[-1][0]
+    next_frame = [0] * len(feeds)
+    worst: dict[int, float] = {}
     compared = 0
-    client = link.client
     f32 = np.float32
 
     def feed_and_compare(now: float) -> None:
-        nonlocal idx, worst, compared
+        nonlocal compared
         now_us = int(round(now * 1e6))
-        while idx < len(incoming) and incoming[idx][0] <= now_us:
-            client.write(incoming[idx][1])
-            idx += 1
-        client.inbox.clear()  # the replayed endpoint's answers are not needed
-        rec = recorded_pos.get(int(round(now * 1e3)))
-        if rec is not None:  # telemetry of this step is built from the state before it
-            n, e, d = nav.read_position_velocity()[:3]
+        for k, (client, frames) in enumerate(feeds):
+            i = next_frame[k]
+            while i < len(frames) and frames[i][0] <= now_us:
+                client.write(frames[i][1])
+                i += 1
+            next_frame[k] = i
+            client.inbox.clear()  # the replayed endpoints' answers are not needed
+        ms = int(round(now * 1e3))
+        for vs, state in nav.items():
+            rec = recorded_pos.get((vs, ms))
+            if rec is None:
+                continue
+            # Telemetry of this step is built from the state before it.
+            n, e, d = state.read_position_velocity()[:3]
             pos = (float(f32(n)), float(f32(e)), float(f32(d)))
             for r in rec:
-                worst = max(worst, math.dist(pos, r))
+                worst[vs] = max(worst.get(vs, 0.0), math.dist(pos, r))
                 compared += 1
 
     loop.run(end_us / 1e6 + sim.dt, feed_and_compare)
@@ -569,10 +630,12 @@ def replay(path: Path | str, scenario: str | None = None,
         "scenario": name,
         "sensors": found_sensors,
         "sysid": sysid,
-        "records": len(records),
-        "incoming_replayed": idx,
+        "records": len(decoded),
+        "incoming_replayed": sum(next_frame),
+        "incoming_by_sysid": {vs: len(frames) for vs, frames in routed.items()},
         "duration_s": end_us / 1e6,
         "position_samples": samples,
         "position_samples_compared": compared,
-        "max_position_deviation_m": worst if compared else math.nan,
+        "max_position_deviation_m": max(worst.values()) if compared else math.nan,
+        "max_position_deviation_by_sysid_m": worst,
     }
