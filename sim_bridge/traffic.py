@@ -52,7 +52,7 @@ from autopilot_emulator.messages import (
     PositionTarget,
 )
 from autopilot_emulator.mission import MISSION, plan_items
-from autopilot_emulator.transports import MemoryLink
+from autopilot_emulator.transports import MemoryEnd, MemoryLink
 from sim_bridge.lockstep import Vehicle
 from sim_bridge.scenario import DroneSpec
 
@@ -92,7 +92,8 @@ class TrafficPilot:
         self.sysid = station_sysid(vehicle.sysid)
         """The system id this pilot sends from."""
         self.client: MavClient | None = None
-        """The pilot's end of its link; None until its first update connects it."""
+        """The pilot's MAVLink client; None until its first update connects it."""
+        self._end: MemoryEnd | None = None
         self.decision_period_s = decision_period_s
         n, e, alt = spec.start
         self.target = [n, e, -alt]
@@ -114,6 +115,12 @@ class TrafficPilot:
         """Its position, as its last LOCAL_POSITION_NED said (m)."""
         self._mode_asked: NavState | None = None
         self._rejected0 = 0
+
+    @property
+    def connected(self) -> bool:
+        """The pilot's link is open (from its first update; a mission's pilot lets go once
+        the mission flies)."""
+        return self._end is not None and not self._end.closed
 
     def due(self, now: float) -> bool:
         """Whether ``update(now)`` would act (stream a setpoint); False: it returns at once."""
@@ -163,6 +170,7 @@ class TrafficPilot:
         ep = self.endpoint
         link = MemoryLink()
         ep.add_link(link.vehicle, "quiet", name=f"traffic pilot {self.sysid}")
+        self._end = link.client
         self.client = MavClient(link.client, target_system=self.vehicle.sysid,
                                 sysid=self.sysid)
         for msg_id in STATUS_STREAMS:
@@ -235,7 +243,8 @@ class TrafficPilot:
             self._command(now, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
         self._command(now, mavlink.MAV_CMD_DO_SET_MODE,
                       mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, MAIN_AUTO, SUB_AUTO_MISSION)
-        client.transport.close()  # the navigator flies it from here
+        assert self._end is not None
+        self._end.close()  # the navigator flies it from here
         self._next_setpoint = math.inf
 
     def _random_step(self) -> None:

@@ -79,7 +79,8 @@ def test_traffic_setpoints_in_the_bridge_tlog_and_replayed_to_zero_deviation(
         beats = [mavutil.interpret_px4_mode(m.base_mode, m.custom_mode)
                  for m in log[(vs, COMPID)] if m.get_type() == "HEARTBEAT"]
         assert beats[0] == "LOITER" and beats[-1] == "OFFBOARD"
-        assert pilot.mode is NavState.OFFBOARD and pilot.armed and not pilot.landed
+        assert pilot.connected and pilot.mode is NavState.OFFBOARD and pilot.armed
+        assert not pilot.landed
         lpn = [m for m in log[(vs, COMPID)] if m.get_type() == "LOCAL_POSITION_NED"]
         assert len(lpn) == 6  # 1 Hz, asked for by the pilot
     out = replay(path, resolver=resolve)
@@ -106,7 +107,7 @@ def test_traffic_mission_upload_in_the_tlog_and_replayed(tmp_path: Path) -> None
     commands = [m.command for m in log[(pilot.sysid, 190)] if m.get_type() == "COMMAND_LONG"]
     assert mavlink.MAV_CMD_DO_SET_MODE in commands
     assert pilot.vehicle.commander.nav_state is NavState.AUTO_MISSION
-    assert pilot.client is not None and pilot.client.transport.closed  # it let go
+    assert not pilot.connected  # it let go
     out = replay(path, resolver=resolve)
     assert out["max_position_deviation_m"] == 0.0
     assert set(out["max_position_deviation_by_sysid_m"]) == {1, vs}
