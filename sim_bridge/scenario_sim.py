@@ -23,6 +23,7 @@ from sim_bridge.scenario import (
     Scenario,
     episode_variant_from_env_table,
 )
+from sim_bridge.stepping import first_due_step
 from sim_bridge.traffic import TrafficPilot
 from sim_bridge.world import World
 
@@ -74,6 +75,11 @@ class EventSchedule:
     @property
     def pending(self) -> bool:
         return bool(self._events)
+
+    @property
+    def next_due_s(self) -> float:
+        """When the next event falls due (``sim_bridge.stepping``: a due source)."""
+        return self._events[0][0] if self._events else math.inf
 
     def due(self, t: float) -> bool:
         return bool(self._events) and t >= self._events[0][0]
@@ -169,9 +175,7 @@ class ScenarioSim:
             k = n
             if traffic:
                 steps = sim.steps
-                k = 1
-                while k < n and not any(p.due((steps + k) * dt) for p in traffic):
-                    k += 1
+                k = first_due_step(traffic, steps + 1, steps + n, dt) - steps
             d = sim.advance(k, stop_after_python_tick)
             n -= d
             done += d

@@ -44,6 +44,7 @@ from autopilot_emulator.link import COMPID
 from autopilot_emulator.mavlink_client import GCS_SYSID, MavClient
 from autopilot_emulator.mavlink_endpoint import Endpoint
 from autopilot_emulator.messages import (
+    FRAME_LOCAL_NED,
     MAIN_AUTO,
     MAIN_OFFBOARD,
     SUB_AUTO_MISSION,
@@ -64,6 +65,9 @@ HEARTBEAT's rate), us."""
 STATUS_STREAMS = (mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE,
                   mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED)
 """What a traffic pilot's link streams besides the HEARTBEAT (its profile is ``quiet``)."""
+_POSITION_MASK = PositionTarget.position_ned(0.0, 0.0, 0.0, yaw=0.0,
+                                             velocity=(0.0, 0.0, 0.0)).type_mask
+"""The type_mask of a traffic setpoint: position, velocity feed-forward and yaw."""
 STATION_SYSID_BASE = 100
 """A traffic pilot's MAVLink system id is this plus its vehicle's (vehicle 2: 102), distinct
 from every vehicle's and from a ground station's (QGC: 255)."""
@@ -122,6 +126,11 @@ class TrafficPilot:
         the mission flies)."""
         return self._end is not None and not self._end.closed
 
+    @property
+    def next_due_s(self) -> float:
+        """When ``update`` next acts (``sim_bridge.stepping``: a due source); inf: never."""
+        return self._next_setpoint
+
     def due(self, now: float) -> bool:
         """Whether ``update(now)`` would act (stream a setpoint); False: it returns at once."""
         return now + 1e-9 >= self._next_setpoint
@@ -137,7 +146,8 @@ class TrafficPilot:
         ep = self.endpoint
         if now >= ep.next_telemetry_s:
             ep.send_telemetry(now)
-        self._receive()
+        if self._end is not None and self._end.pending():
+            self._receive()
         if self.spec.behaviour == "mission":
             self._start_mission(now)
             return
@@ -151,9 +161,11 @@ class TrafficPilot:
             self._cruise(dt)
         elif spec.behaviour == "path":
             self._follow(dt)
-        client.setpoint(PositionTarget.position_ned(
-            self.target[0], self.target[1], self.target[2], yaw=self.yaw,
-            velocity=self.velocity), int(now * 1000))
+        # PositionTarget.position_ned(*target, yaw, velocity), encoded without the object.
+        target, v = self.target, self.velocity
+        client.send(client.codec.set_position_target_local_ned_encode(
+            int(now * 1000), self.vehicle.sysid, COMPID, FRAME_LOCAL_NED, _POSITION_MASK,
+            target[0], target[1], target[2], v[0], v[1], v[2], 0.0, 0.0, 0.0, self.yaw, 0.0))
         self.setpoints_sent += 1
         if self.mode is not NavState.OFFBOARD and self.armed and not self.landed:
             self._mode_asked = NavState.OFFBOARD
@@ -180,8 +192,10 @@ class TrafficPilot:
 
     def _receive(self) -> list[Any]:
         """Decode what arrived; what it says of the vehicle updates the pilot's picture."""
-        assert self.client is not None
-        msgs = self.client.recv()
+        client = self.client
+        assert client is not None
+        msgs = client.recv()
+        client.received.clear()  # the pilot keeps its picture, not the messages
         for m in msgs:
             kind = m.get_type()
             if kind == "HEARTBEAT":
