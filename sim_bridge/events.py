@@ -90,10 +90,15 @@ class EventMonitor:
 
     def check(self, vehicles: list[Vehicle], learner: Vehicle, target: Vehicle | None,
               catch_radius_m: float, now: float, camera: PinholeCamera | None = None,
-              expect_flight: bool = True) -> list[Event]:
-        """All events of this instant, learner's first."""
+              expect_flight: bool = True, horizon_s: float = -math.inf) -> list[Event]:
+        """All events of this instant, learner's first. ``horizon_s``: the caller's next
+        check will not come before then, so where the bound ends sooner this one looks (and
+        bounds afresh from now, measuring again every drone known clear of the obstacles only
+        till before then) instead of answering from the bound: the same events, a bound that
+        lasts."""
         key = _quiet_key(vehicles, learner, target, catch_radius_m)
-        if (now < self._quiet_until and key == self._quiet_key
+        if (now < self._quiet_until and horizon_s <= self._quiet_until
+                and key == self._quiet_key
                 and all(v.airframe.crashed is None for v in vehicles)):
             self.skipped += 1
             return []
@@ -108,7 +113,10 @@ class EventMonitor:
         lp = pos[learner.sysid]
         if target is not None and math.dist(lp, pos[target.sysid]) <= catch_radius_m:
             events.append(Event("catch", "target", learner.sysid, lp, now, target.sysid))
-        due = [v for v in vehicles if now >= self._safe_until.get(v.sysid, -math.inf)]
+        # Measured again: the drones no longer known clear of every obstacle, and (for a
+        # caller that checks next at horizon_s) those known clear only till before then.
+        until = max(now, horizon_s)
+        due = [v for v in vehicles if until >= self._safe_until.get(v.sysid, -math.inf)]
         if due:
             self.looks += 1
             # The bounding boxes first: the mesh is queried only for a drone near one.

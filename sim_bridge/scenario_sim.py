@@ -23,7 +23,7 @@ from sim_bridge.scenario import (
     Scenario,
     episode_variant_from_env_table,
 )
-from sim_bridge.stepping import first_due_step
+from sim_bridge.stepping import first_due_step, first_timed_step
 from sim_bridge.traffic import TrafficPilot
 from sim_bridge.world import World
 
@@ -76,10 +76,11 @@ class EventSchedule:
     def pending(self) -> bool:
         return bool(self._events)
 
-    @property
-    def next_due_s(self) -> float:
-        """When the next event falls due (``sim_bridge.stepping``: a due source)."""
-        return self._events[0][0] if self._events else math.inf
+    def first_step(self, start: int, end: int, dt: float) -> int:
+        """The first step in [start, end) at which an event falls due (a ``stepping``
+        source)."""
+        return first_timed_step(self._events[0][0] if self._events else math.inf, self.due,
+                                start, end, dt)
 
     def due(self, t: float) -> bool:
         return bool(self._events) and t >= self._events[0][0]
@@ -186,9 +187,11 @@ class ScenarioSim:
     def run(self, seconds: float) -> None:
         self.advance(int(round(seconds * self.sim.physics_hz)))
 
-    def events(self) -> list[Event]:
+    def events(self, horizon_s: float = -math.inf) -> list[Event]:
+        """Every event of this instant (``EventMonitor.check``; ``horizon_s`` its)."""
         return self.monitor.check(self.sim.vehicles, self.learner, self.target,
-                                  self.scenario.catch_radius_m, self.sim.time_s, self.camera)
+                                  self.scenario.catch_radius_m, self.sim.time_s, self.camera,
+                                  horizon_s=horizon_s)
 
     @staticmethod
     def pose(v: Vehicle) -> tuple[tuple[float, float, float], Quat]:

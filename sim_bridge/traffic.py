@@ -56,6 +56,7 @@ from autopilot_emulator.mission import MISSION, plan_items
 from autopilot_emulator.transports import MemoryEnd, MemoryLink
 from sim_bridge.lockstep import Vehicle
 from sim_bridge.scenario import DroneSpec
+from sim_bridge.stepping import first_timed_step
 
 TRAFFIC_SETPOINT_PERIOD_S = 0.1
 """Setpoint stream period of a traffic pilot (10 Hz, above PX4's 2 Hz minimum)."""
@@ -126,10 +127,9 @@ class TrafficPilot:
         the mission flies)."""
         return self._end is not None and not self._end.closed
 
-    @property
-    def next_due_s(self) -> float:
-        """When ``update`` next acts (``sim_bridge.stepping``: a due source); inf: never."""
-        return self._next_setpoint
+    def first_step(self, start: int, end: int, dt: float) -> int:
+        """The first step in [start, end) at which ``update`` acts (a ``stepping`` source)."""
+        return first_timed_step(self._next_setpoint, self.due, start, end, dt)
 
     def due(self, now: float) -> bool:
         """Whether ``update(now)`` would act (stream a setpoint); False: it returns at once."""

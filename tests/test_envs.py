@@ -408,7 +408,7 @@ def _fly_tick_by_tick(patch):
         self.fast_ticks = False
 
     patch.setattr(LockstepSim, "__init__", python_ticks)
-    patch.setattr(MavlinkPilotEnv, "_quiet_stretch", lambda self, i, j, *rest: j)
+    patch.setattr(MavlinkPilotEnv, "quiet_stretches", False)
 
 
 def test_compiled_ticks_and_quiet_stretches_change_nothing(monkeypatch):

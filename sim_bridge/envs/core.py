@@ -11,7 +11,6 @@ means" (thesis) and taken from the world. Nothing moves a drone but its motors.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field, fields
 from typing import Any
 
@@ -31,11 +30,10 @@ from sim_bridge.events import Event
 from sim_bridge.frames import quat_from_euler
 from sim_bridge.scenario import EpisodeVariation, Scenario, check_placement, episode_variant
 from sim_bridge.scenario_sim import ScenarioSim
+from sim_bridge.stepping import EVENT_CHECK_STEPS, Cadence, first_due_step, next_multiple
 
 SETPOINT_PERIOD_S = 0.1
 """The env streams its setpoint at 10 Hz (MAVSDK streams at 20 Hz; PX4 needs > 2 Hz)."""
-EVENT_CHECK_STEPS = 5
-"""Physics steps between collision/catch checks (every 20 ms at 250 Hz)."""
 OFFBOARD_PRESTREAM_S = 0.3
 """At an episode's start the hold setpoint streams this long before the switch to OFFBOARD
 (PX4 refuses OFFBOARD without a setpoint stream), s."""
@@ -161,6 +159,9 @@ class MavlinkPilotEnv(gym.Env):  # type: ignore[type-arg]
     """Base class: owns the scenario instance, the endpoint, the client and the stepping."""
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 1, "autoreset_mode": "NextStep"}
+    quiet_stretches = True
+    """Run the physics past the polls and event checks that would do nothing (False: stop at
+    every one, as the reference flight of the equivalence test does)."""
 
     def __init__(self, scenario: Scenario, config: EnvConfig, render_mode: str | None = None
                  ) -> None:
@@ -215,7 +216,12 @@ class MavlinkPilotEnv(gym.Env):  # type: ignore[type-arg]
     # -- the MAVLink path -----------------------------------------------------------------
     def _fly(self, sp: PositionTarget, seconds: float, check_events: bool = False
              ) -> StepOutcome:
-        """Stream sp for ``seconds`` of simulated time; stop early on a learner event."""
+        """Stream sp for ``seconds`` of simulated time; stop early on a learner event.
+
+        The physics runs in stretches up to the next step at which something is due
+        (``sim_bridge.stepping``): the setpoint stream, a poll of a link with input or with
+        telemetry due, an event check the monitor's quiet bound does not answer, and, inside
+        ``ScenarioSim.advance``, the traffic pilots and timed events."""
         ss = self.ss
         assert ss is not None
         sim = ss.sim
@@ -224,6 +230,9 @@ class MavlinkPilotEnv(gym.Env):  # type: ignore[type-arg]
         poll_every = int(round(sim.physics_hz / sim.position_hz))
         ep = self.endpoint
         client = self.client
+        monitor = ss.monitor
+        origin = sim.steps  # the step of i = 0, from which the cadences count
+        dt = sim.dt
         out = StepOutcome()
         i = 0
         while i < n:
@@ -235,47 +244,31 @@ class MavlinkPilotEnv(gym.Env):  # type: ignore[type-arg]
                 ep.poll(now)
                 if now >= ep.next_telemetry_s:
                     ep.send_telemetry(now)
-            # Up to the next step with anything to do here (ScenarioSim.advance runs the
-            # traffic pilots at their own steps, exactly as step() would).
-            next_sp = min(n, i - i % every_sp + every_sp)
-            j = min(next_sp, i - i % poll_every + poll_every)
+            next_sp = min(n, next_multiple(i, every_sp))
+            j = min(next_sp, next_multiple(i, poll_every))
             if check_events:
-                j = min(j, i - i % EVENT_CHECK_STEPS + EVENT_CHECK_STEPS)
-            if j < next_sp and ep.idle():
-                j = self._quiet_stretch(i, j, next_sp, poll_every, check_events)
+                j = min(j, next_multiple(i, EVENT_CHECK_STEPS))
+            if j < next_sp and self.quiet_stretches and ep.idle():
+                # Past the polls that would find the link idle and the event checks the
+                # monitor's bound answers: to the first with telemetry due or the bound over.
+                sources = [Cadence(origin, poll_every, ep.next_telemetry_s)]
+                if check_events:
+                    sources.append(Cadence(origin, EVENT_CHECK_STEPS, monitor.quiet_until(
+                        sim.vehicles, ss.learner, ss.target, ss.scenario.catch_radius_m)))
+                j = first_due_step(sources, origin + j, origin + next_sp, dt) - origin
             # Stops early after a position-loop tick run in Python (it may have queued
             # messages for the next poll); every other poll and event check it passes would
             # have done nothing (the link idle, no event possible yet).
             i += ss.advance(j - i, stop_after_python_tick=True)
             if check_events and i % EVENT_CHECK_STEPS == 0:
-                out = self._classify(ss.events())
+                # Look now rather than stop again before the next setpoint only for the
+                # check the bound would then need (the same events: a look finds what there
+                # is, the bound answers only where there is nothing).
+                horizon = (origin + next_multiple(i, every_sp)) * dt
+                out = self._classify(ss.events(horizon_s=horizon))
                 if out.outcome is not None:
                     break
         return out
-
-    def _quiet_stretch(self, i: int, j: int, end: int, poll_every: int,
-                       check_events: bool) -> int:
-        """The furthest step in (j, end] the stretch from step i may run to: before the
-        telemetry falls due and (when checking events) before an event can have occurred."""
-        ss = self.ss
-        assert ss is not None
-        sim = ss.sim
-        steps0, dt = sim.steps, sim.dt
-        due = self.endpoint.next_telemetry_s
-        quiet = (ss.monitor.quiet_until(sim.vehicles, ss.learner, ss.target,
-                                        ss.scenario.catch_radius_m)
-                 if check_events else math.inf)
-        while j < end:
-            t = (steps0 + j - i) * dt  # sim.time_s at step j, as it will read
-            if j % poll_every == 0 and t >= due:
-                break  # the telemetry check at this poll would send
-            if check_events and j % EVENT_CHECK_STEPS == 0 and t >= quiet:
-                break  # the event check here must look
-            nxt = j - j % poll_every + poll_every
-            if check_events:
-                nxt = min(nxt, j - j % EVENT_CHECK_STEPS + EVENT_CHECK_STEPS)
-            j = min(end, nxt)
-        return j
 
     def _read_telemetry(self) -> None:
         """REQUEST_MESSAGE for position and attitude; decode the replies."""
