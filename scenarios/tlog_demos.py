@@ -47,6 +47,7 @@ from sim_bridge.envs.observations import Percept, counter3d_observation
 from sim_bridge.envs.rewards import reward_ch6
 from sim_bridge.frames import wrap_pi
 from sim_bridge.scenario_sim import ScenarioSim
+from sim_bridge.stepping import EVENT_CHECK_STEPS
 
 
 def classify_setpoint(msg: Any, yaw: float) -> int | None:
@@ -130,7 +131,7 @@ def tlog_demonstrations(path: str | Path, episode_id: int = -2_000_000) -> Trans
         active = cmd.nav_state is NavState.OFFBOARD or cmd.nav_state.is_manual
         boundary = ss.sim.steps % period_steps == 0
         events: list[Any] = [e for e in ss.events() if e.sysid == 1] \
-            if obs is not None and ss.sim.steps % 5 == 0 else []
+            if obs is not None and ss.sim.steps % EVENT_CHECK_STEPS == 0 else []
         if boundary or events:
             new_obs, dist = _observe(ss, cfg, nav)
             if obs is not None:

@@ -36,6 +36,7 @@ from sim_bridge.lockstep import LockstepSim
 from sim_bridge.scenario import Scenario
 from sim_bridge.scenario_sim import ScenarioSim
 from sim_bridge.sensors import SensorProfile, sensor_profile
+from sim_bridge.stepping import EVENT_CHECK_STEPS, Cadence, Timed, first_due_step
 from sim_bridge.world_channel import WorldPublisher
 from sim_bridge.world_channel import encode as encode_world
 
@@ -150,24 +151,21 @@ class SimLoop:
         advance = self.stepper.advance
         dt = sim.dt
         end = sim.steps + n
+        polls = Cadence(0, every)
         while sim.steps < end:
             steps = sim.steps
             now = steps * dt  # == sim.time_s
             if steps % every == 0:
                 for ep in eps:
                     ep.poll(now)
-            t_next = math.inf
             for ep in eps:
                 if now >= ep.next_telemetry_s:
                     ep.send_telemetry(now)
-                t_next = min(t_next, ep.next_telemetry_s)
-            # Up to (not into) the next step at which step() would do anything: the next
-            # poll, or one step before the next stream is due (stopping early only costs a
-            # check there).
-            stop = min(end, steps - steps % every + every)
-            if t_next < math.inf:
-                stop = min(stop, int(t_next / dt) - 1)
-            advance(max(stop - steps, 1))
+            # Up to the next step at which step() would do anything here: a poll, or a
+            # stream due (the traffic pilots and timed events are ScenarioSim.advance's).
+            stop = first_due_step([polls, *(Timed(ep.next_telemetry_s) for ep in eps)],
+                                  steps + 1, end, dt)
+            advance(stop - steps)
 
     def close(self) -> None:
         for ep in self.endpoints:
@@ -335,7 +333,7 @@ class Bridge:
             return
         sim = ss.sim
         steps = sim.steps
-        if self.outcome is None and steps % 5 == 0:
+        if self.outcome is None and steps % EVENT_CHECK_STEPS == 0:
             for ev in ss.events():
                 if ev.sysid == ss.learner.sysid:
                     self.outcome = {"outcome": {"catch": "caught"}.get(ev.kind, ev.kind),
