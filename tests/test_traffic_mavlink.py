@@ -111,3 +111,23 @@ def test_traffic_mission_upload_in_the_tlog_and_replayed(tmp_path: Path) -> None
     out = replay(path, resolver=resolve)
     assert out["max_position_deviation_m"] == 0.0
     assert set(out["max_position_deviation_by_sysid_m"]) == {1, vs}
+
+
+def test_pilot_learns_a_mode_change_from_the_heartbeat_and_switches_back() -> None:
+    """Thrown out of OFFBOARD (a failsafe's LOITER, here set on the commander directly), the
+    pilot sees it in the next HEARTBEAT (1 Hz) and asks for OFFBOARD again: it knows its
+    vehicle only from what the link brings."""
+    from sim_bridge.scenario_sim import ScenarioSim
+
+    ss = ScenarioSim(resolve("open-sky-30m"))
+    pilot = ss.traffic[0]
+    cmd = pilot.vehicle.commander
+    ss.run(2.02)
+    assert cmd.nav_state is NavState.OFFBOARD and pilot.mode is NavState.OFFBOARD
+    assert cmd.set_mode(NavState.AUTO_LOITER, ss.time_s).accepted
+    ss.run(0.9)  # to t = 2.92: no HEARTBEAT since t = 2
+    assert cmd.nav_state is NavState.AUTO_LOITER and pilot.mode is NavState.OFFBOARD
+    ss.run(0.1)  # the HEARTBEAT of t = 3 says LOITER; the pilot's DO_SET_MODE follows it
+    assert cmd.nav_state is NavState.OFFBOARD
+    assert [t for t, s in cmd.mode_history if s is NavState.OFFBOARD][-1] == pytest.approx(3.0)
+    assert pilot.endpoint.acks == {"MAV_RESULT_ACCEPTED": 4}  # 2 intervals, 2 mode switches
