@@ -253,6 +253,7 @@ class Bf16Learner:
             shadows[s.name].data = s.view(self.weights16)
             target_shadows[s.name].data = s.view(self.target16)
         self.trainable = [s for s in self.slots if params[s.name].requires_grad]
+        self.q16.requires_grad_(False)  # a layer frozen since the last repack needs no grad
         for s in self.trainable:
             p = params[s.name]
             self.optimizer.state[p] = {

@@ -325,6 +325,13 @@ def test_fused_update_leaves_frozen_layers_and_eager_matches_compiled() -> None:
         eager.apply(0.01)
     finally:
         mixed_precision._kernel["fn"] = compiled
+    assert not any(p.requires_grad for name, p in mp.q16.named_parameters()
+                   if name.startswith(("conv1", "head")))  # no gradient computed for them
+    eager_frozen, _, _ = _bf16_learner()  # a layer frozen later (agent.freeze): repacked
+    eager_frozen.q.dense2.requires_grad_(False)
+    eager_frozen.repack()
+    assert not eager_frozen.q16.dense2.weight.requires_grad
+    assert "dense2.weight" not in {s.name for s in eager_frozen.trainable}
     for (name, p), r in zip(mp.q.named_parameters(), ref_q.parameters(), strict=True):
         if name.startswith(("conv1", "head")):
             assert torch.equal(p.detach(), r.detach()), name  # frozen: not moved
