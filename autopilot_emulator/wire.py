@@ -232,3 +232,24 @@ def receive_datagrams(sock_of: Callable[[], socket.socket | None], stop: threadi
             codec.robust_parsing = True
             continue
         on_messages(msgs, addr)
+
+
+def start_socket_threads(loops: tuple[Callable[[], None], ...], prefix: str,
+                         threads: list[threading.Thread]) -> None:
+    """Start each of ``loops`` (a socket's receive and periodic loops) as a daemon thread
+    named ``prefix-<loop>``, appended to ``threads`` for ``stop_socket_threads``."""
+    for loop in loops:
+        t = threading.Thread(target=loop, daemon=True, name=f"{prefix}-{loop.__name__}")
+        t.start()
+        threads.append(t)
+
+
+def stop_socket_threads(stop: threading.Event, threads: list[threading.Thread],
+                        sock: socket.socket | None) -> None:
+    """Stop what ``start_socket_threads`` started: set ``stop``, join the threads (1 s each),
+    close ``sock``; the caller drops its reference to the socket."""
+    stop.set()
+    for t in threads:
+        t.join(timeout=1.0)
+    if sock is not None:
+        sock.close()

@@ -159,18 +159,12 @@ class PayloadNode:
         local = all(h in ("127.0.0.1", "localhost") for h, _ in self.gcs)
         sock.bind(("127.0.0.1" if local else "0.0.0.0", 0))
         sock.settimeout(0.1)
-        for target in (self._receive_loop, self._periodic_loop):
-            t = threading.Thread(target=target, daemon=True, name=f"payload-{target.__name__}")
-            t.start()
-            self._threads.append(t)
+        wire.start_socket_threads((self._receive_loop, self._periodic_loop), "payload",
+                                  self._threads)
 
     def close(self) -> None:
-        self._stop.set()
-        for t in self._threads:
-            t.join(timeout=1.0)
-        if self._sock is not None:
-            self._sock.close()
-            self._sock = None
+        wire.stop_socket_threads(self._stop, self._threads, self._sock)
+        self._sock = None
 
     def _send(self, codec: Any, msg: Any) -> None:
         with self._lock:

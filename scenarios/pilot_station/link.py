@@ -94,10 +94,8 @@ class StationLink:
         self._sock = sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         sock.bind((self.host, 0))
         sock.settimeout(0.1)
-        for target in (self._receive_loop, self._heartbeat_loop):
-            t = threading.Thread(target=target, daemon=True, name=f"station-{target.__name__}")
-            t.start()
-            self._threads.append(t)
+        wire.start_socket_threads((self._receive_loop, self._heartbeat_loop), "station",
+                                  self._threads)
         return self.port
 
     @property
@@ -111,12 +109,8 @@ class StationLink:
         return f"udpout:{self.host}:{self.port}"
 
     def close(self) -> None:
-        self._stop.set()
-        for t in self._threads:
-            t.join(timeout=1.0)
-        if self._sock is not None:
-            self._sock.close()
-            self._sock = None
+        wire.stop_socket_threads(self._stop, self._threads, self._sock)
+        self._sock = None
 
     # -- sending -------------------------------------------------------------------------------
     def send_manual(self, x: int, y: int, z: int, r: int) -> None:
