@@ -2,7 +2,8 @@
 
 A pilot maps what a companion computer knows (own position/velocity/heading from telemetry,
 the target's position "by external means") to an offboard setpoint; the runner sends it over
-MAVLink at the pilot's decision rate. No obstacle avoidance in either (as in the thesis).
+MAVLink at the pilot's decision rate. No obstacle avoidance in either (as in the thesis); the
+discrete expert (a DQfD demonstrator) goes round other drones.
 """
 
 from __future__ import annotations
@@ -93,31 +94,49 @@ PILOTS = {"direct": DirectPursuit, "pronav": ProportionalNavigation}
 
 
 class DiscretePursuitExpert:
-    """The direct method expressed in an environment's discrete actions: a demonstrator for
-    DQfD. Counter3D: turn towards the target when its bearing is off by more than
-    ``yaw_tolerance_deg``, climb/descend when it is more than ``alt_tolerance_m`` above/below,
-    else forward. Counter2D: turn until the track angle is within tolerance, else forward.
-    It reads the bearing from the env's telemetry-based learner state (a compass)."""
+    """The direct method expressed in an environment's discrete actions, with a detour round
+    other drones: a demonstrator for DQfD. Counter3D: turn towards the goal when its bearing
+    is off by more than ``yaw_tolerance_deg``, climb/descend when it is more than
+    ``alt_tolerance_m`` above/below, else forward. Counter2D: turn until the track angle is
+    within tolerance, else forward. The goal is the target, or, while another drone stands
+    within ``clearance_m`` of the line ahead to the target, a waypoint ``clearance_m`` beside
+    that drone on the side the learner is already on (thesis Figure VII-10: the DRL agent
+    goes round the obstacle drone the direct method flies into; ``clearance_m`` 0 turns the
+    detour off). The bearing comes from the env's telemetry-based learner state (a compass);
+    the other drones' positions from the simulation (what a demonstrator may know)."""
 
     def __init__(self, env: object, yaw_tolerance_deg: float = 15.0,
-                 alt_tolerance_m: float = 0.3) -> None:
+                 alt_tolerance_m: float = 0.3, clearance_m: float = 1.6) -> None:
         self.env = getattr(env, "unwrapped", env)
         self.yaw_tol = math.radians(yaw_tolerance_deg)
         self.alt_tol = alt_tolerance_m
+        self.clearance = clearance_m
+
+    def goal(self) -> tuple[float, float, float]:
+        """Where the expert flies now: the target, or the detour waypoint."""
+        env = self.env
+        target = env.target_position()  # type: ignore[attr-defined]
+        if self.clearance <= 0.0:
+            return target
+        ss = env.ss  # type: ignore[attr-defined]
+        pos = env.state.pos  # type: ignore[attr-defined]
+        others = [v.airframe.read_position_velocity()[:3] for v in ss.sim.vehicles
+                  if v is not ss.learner and v is not ss.target]
+        return detour_waypoint(pos, target, others, self.clearance)
 
     def __call__(self, obs: Mapping[str, Any]) -> int:
         env = self.env
         kind = env.config.kind  # type: ignore[attr-defined]
         state = env.state  # type: ignore[attr-defined]
-        target = env.target_position()  # type: ignore[attr-defined]
-        dn, de, dd = (target[i] - state.pos[i] for i in range(3))
+        goal = self.goal()
+        dn, de, dd = (goal[i] - state.pos[i] for i in range(3))
         psi = math.atan2(de, dn) - state.yaw
         psi = (psi + math.pi) % (2 * math.pi) - math.pi
         if kind == "counter3d":
             if abs(psi) > self.yaw_tol and math.hypot(dn, de) > 1.0:
                 return 1 if psi < 0 else 2
             if dd < -self.alt_tol:
-                return 4  # target above: up
+                return 4  # goal above: up
             if dd > self.alt_tol:
                 return 3
             return 0
@@ -126,3 +145,34 @@ class DiscretePursuitExpert:
                 return 1 if psi < 0 else 2
             return 0
         raise ValueError(f"no discrete expert for env kind {kind!r}")
+
+
+def detour_waypoint(pos: Vec3 | Any, target: Vec3 | Any, others: list[Any],
+                    clearance_m: float) -> tuple[float, float, float]:
+    """The target, or the point ``clearance_m`` beside the nearest drone of ``others`` that
+    stands ahead within ``clearance_m`` of the horizontal line from ``pos`` to ``target``
+    (NED metres), on the learner's side of it; at that drone's altitude, so the detour is a
+    side-step, not a climb (0.25 m per step). Once that drone is behind, the target again."""
+    tn, te = target[0] - pos[0], target[1] - pos[1]
+    length = math.hypot(tn, te)
+    if length < 1e-6:
+        return (float(target[0]), float(target[1]), float(target[2]))
+    un, ue = tn / length, te / length
+    best: tuple[float, tuple[float, float, float]] | None = None
+    for o in others:
+        on, oe = o[0] - pos[0], o[1] - pos[1]
+        along = on * un + oe * ue
+        side = -on * ue + oe * un  # > 0: the drone is right of the line
+        if not 0.0 < along < length or abs(side) >= clearance_m:
+            continue
+        if abs(o[2] - target[2]) > 1.5 and abs(o[2] - pos[2]) > 1.5:
+            continue  # well above or below both: no obstacle on the way
+        # Pass on the side the learner already is (left of the drone when it is right).
+        s = -1.0 if side >= 0.0 else 1.0
+        wp = (o[0] - s * ue * clearance_m * 1.25, o[1] + s * un * clearance_m * 1.25,
+              float(o[2]))
+        if best is None or along < best[0]:
+            best = (along, (float(wp[0]), float(wp[1]), wp[2]))
+    if best is None:
+        return (float(target[0]), float(target[1]), float(target[2]))
+    return best[1]

@@ -49,6 +49,39 @@ def test_discrete_pursuit_expert_and_its_demonstrations():
     assert 4 in demos.action  # it climbs
 
 
+def test_detour_waypoint_sidesteps_a_drone_on_the_line_only():
+    from agents.pilots import detour_waypoint
+
+    pos, target = (0.0, 0.0, -4.0), (10.0, 0.0, -5.0)
+    # Nothing near the line, or the drone behind / beyond the target: fly at the target.
+    assert detour_waypoint(pos, target, [(5.0, 3.0, -4.5)], 1.6) == target
+    assert detour_waypoint(pos, target, [(-2.0, 0.0, -4.5)], 1.6) == target
+    assert detour_waypoint(pos, target, [(12.0, 0.0, -4.5)], 1.6) == target
+    assert detour_waypoint(pos, target, [(5.0, 0.0, -12.0)], 1.6) == target  # far above
+    # On the line, a little right of it: the waypoint is beside it on the left, at its height.
+    n, e, d = detour_waypoint(pos, target, [(5.0, 0.2, -4.5)], 1.6)
+    assert n == pytest.approx(5.0) and e == pytest.approx(0.2 - 2.0) and d == -4.5
+    # The nearer of two drones on the line is the one gone round first.
+    assert detour_waypoint(pos, target, [(7.0, -0.1, -4.5), (3.0, -0.1, -4.5)],
+                           1.6)[0] == pytest.approx(3.0)
+
+
+def test_expert_goes_round_the_obstacle_drone_the_direct_rule_flies_into():
+    """thesis/ch7-3d-obstacle: the detour makes DQfD demonstrations of the Figure VII-10
+    manoeuvre; without it (clearance 0) the discrete expert crashes like the direct method."""
+    from agents.pilots import DiscretePursuitExpert
+    from agents.train import evaluate
+
+    env = make_env("thesis/ch7-3d-obstacle")
+    try:
+        straight = evaluate(DiscretePursuitExpert(env, clearance_m=0.0), env, 3, 0)
+        detour = evaluate(DiscretePursuitExpert(env), env, 3, 0)
+    finally:
+        env.close()
+    assert straight["success_rate"] == 0.0  # measured: every episode a drone crash
+    assert detour["success_rate"] == 1.0  # measured 20 of 20 (seeds 7000-7019), 18.8 steps
+
+
 def test_train_with_expert_demonstrations_cli(tmp_path):
     from scenarios.cli import main
 
