@@ -31,6 +31,7 @@ from autopilot_emulator.params import Parameters
 from sim_bridge.airframe import AirframeConfig, F450Airframe
 from sim_bridge.battery import Battery, BatteryConfig, PowerModule
 from sim_bridge.sensors import SensorProfile, SensorSuite, estimator_tuning, sensor_profile
+from sim_bridge.stepping import Cadence, first_due_step
 
 
 @dataclass
@@ -189,20 +190,22 @@ class LockstepSim:
                 done += k
                 if n == 0:
                     break
-            k = n
             python_tick = False
+            ticks = []
             for v in vehicles:
                 ap = v.autopilot
                 af = v.airframe
                 if ap._tick % ap._div == 0:
                     python_tick |= not ap.begin_tick(af)
-                k = min(k, ap.frames_to_outer)
+                ticks.append(Cadence(self.steps + ap.frames_to_outer, ap._div))
                 fixed = ap.fixed_esc
                 ap._c.set_mode(-1.0 if fixed is None else fixed,  # type: ignore[union-attr]
                                af.crashed is not None)
                 ap._c.battery_drawn = v.battery.drawn_as  # type: ignore[union-attr]
-            if python_tick and stop_after_python_tick:
-                k = 1
+            # The stretch runs up to the next position-loop tick of any vehicle (each one's
+            # ticks a due source, as links and events are to the env and the bridge).
+            k = 1 if python_tick and stop_after_python_tick else \
+                first_due_step(ticks, self.steps + 1, self.steps + n, self.dt) - self.steps
             c_advance(loops, k, self.steps)
             self._close_stretch(k)
             n -= k

@@ -8,8 +8,8 @@ poll or a client's setpoint stream (``Cadence``: every so many steps), an endpoi
 (due at a time, acted on at a poll: a ``Cadence`` with a time), the collision and catch checks
 (every EVENT_CHECK_STEPS, or from the event monitor's quiet bound on). ``first_due_step``
 is the first step at which any is due, exactly the step that asking every step in turn would
-find; a stretch up to it has nothing to do but physics (``LockstepSim.advance``, whose own
-stretches run between the autopilots' position-loop ticks).
+find; a stretch up to it has nothing to do but physics (``LockstepSim.advance``, which runs
+it in stretches by the same rule, each autopilot's position-loop ticks a ``Cadence``).
 """
 
 from __future__ import annotations
