@@ -738,6 +738,9 @@ def build_evaluate_parser() -> argparse.ArgumentParser:
                    help="fly the agent's drone on this sensor profile (ideal, sih, gps, rtk; "
                    "default: the scenario's)")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON line")
+    p.add_argument("--out", default=None, metavar="FILE.json",
+                   help="also write the summary to this JSON file (an input of "
+                   "`counterdrone report`)")
     return p
 
 
@@ -776,4 +779,10 @@ def main_evaluate(argv: Sequence[str] | None, make_env: EnvFactory) -> int:
         print(f"outcomes {result['outcomes']}, crash categories {result['crash_categories']}")
     if args.json:
         print(json.dumps(result, default=_json_default))
+    if args.out:
+        from agents.checkpoint import atomic_write_text
+
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(Path(args.out), json.dumps(result, default=_json_default, indent=1)
+                          + "\n")
     return 0

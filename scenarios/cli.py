@@ -743,7 +743,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print the summary as one JSON line")
     p.set_defaults(func=_cmd_sweep)
     p = sub.add_parser("report", help="figures and thesis tables of training runs / sweeps")
-    p.add_argument("runs", nargs="+", help="run folders or sweep folders")
+    p.add_argument("runs", nargs="+", help="run folders, sweep folders or greedy tests "
+                   "(`evaluate --out` files, or folders of them)")
     p.add_argument("--out", required=True, help="folder for the figures and tables")
     p.add_argument("--watch", type=float, default=None, metavar="SECONDS",
                    help="redraw every SECONDS until interrupted (a live training view)")

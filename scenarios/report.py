@@ -26,6 +26,11 @@ greedy evaluation of ``evaluations.csv``, and the sweep's test where there is on
 V, VI-5, VII-3), mean and spread (population standard deviation), beside the thesis' row of
 that preset (``THESIS``); transfer metrics (jump-start, time to threshold, asymptote:
 ``agents.tl_metrics``) for runs that name the run they transferred from.
+
+Greedy tests (``counterdrone evaluate ... --out FILE.json``: a run's checkpoint or a shipped
+``pretrained:NAME`` flown in any preset) are inputs too, as the files or folders holding them:
+one row each (checkpoint, scenario, sensors) with the thesis' test figure of that preset, so a
+table of Chapter VII's three presets or Table IV-3 comes from the tests themselves.
 """
 
 from __future__ import annotations
@@ -98,20 +103,69 @@ def _rows(path: Path) -> list[dict[str, str]]:
         return list(csv.DictReader(fh))
 
 
-def find_runs(paths: Sequence[Path]) -> list[Path]:
-    """Run folders among ``paths``: a run folder itself, or every run folder inside a sweep
-    folder (one level down)."""
+EVALUATION_KEYS = ("checkpoint", "scenario", "episodes", "success_rate", "mean_return",
+                   "mean_steps")
+"""What makes a JSON file a greedy test (``counterdrone evaluate --out``)."""
+
+
+def read_evaluation(path: Path) -> dict[str, Any] | None:
+    """The greedy test in ``path``, or None where it is not one."""
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    if not isinstance(data, dict) or any(k not in data for k in EVALUATION_KEYS):
+        return None
+    return data
+
+
+def find_inputs(paths: Sequence[Path]) -> tuple[list[Path], list[Path]]:
+    """(run folders, greedy-test files) among ``paths``: a run folder itself, every run folder
+    inside a sweep folder (one level down), a test file, or the test files in a folder."""
     runs: list[Path] = []
+    tests: list[Path] = []
     for p in paths:
         if (p / "metrics.csv").is_file():
             runs.append(p)
             continue
+        if p.is_file():
+            if read_evaluation(p) is None:
+                raise ReportError(f"{p}: not a greedy test (`counterdrone evaluate --out` "
+                                  f"writes one with {', '.join(EVALUATION_KEYS)})")
+            tests.append(p)
+            continue
         inner = sorted(q for q in p.iterdir() if (q / "metrics.csv").is_file()) \
             if p.is_dir() else []
-        if not inner:
-            raise ReportError(f"{p}: not a run folder (no metrics.csv) nor a sweep folder")
+        found = sorted(q for q in p.glob("*.json") if read_evaluation(q) is not None) \
+            if p.is_dir() else []
+        if not inner and not found:
+            raise ReportError(f"{p}: not a run folder (no metrics.csv), a sweep folder nor "
+                              "a greedy test")
         runs.extend(inner)
-    return runs
+        tests.extend(found)
+    return runs, tests
+
+
+def test_rows(files: Sequence[Path]) -> list[dict[str, Any]]:
+    """One row per greedy test: its figures as ``evaluate`` wrote them, the thesis' test of
+    that preset beside them."""
+    rows = []
+    for f in files:
+        e = read_evaluation(f)
+        assert e is not None
+        scenario = str(e["scenario"])
+        th = THESIS.get(scenario.removesuffix("-detector"))
+        rows.append({
+            "file": str(f), "checkpoint": str(e["checkpoint"]), "scenario": scenario,
+            "sensors": e.get("sensors"), "episodes": int(e["episodes"]),
+            "success_rate": float(e["success_rate"]),
+            "mean_return": float(e["mean_return"]), "mean_steps": float(e["mean_steps"]),
+            "time_to_catch_s": e.get("time_to_catch_s"),
+            "crash_categories": e.get("crash_categories") or {},
+            "outcomes": e.get("outcomes") or {},
+            "thesis": th,
+        })
+    return rows
 
 
 class Run:
@@ -414,10 +468,12 @@ def _thesis_cell(th: dict[str, Any] | None, key: str, pct: bool = False) -> str:
 
 
 def markdown(tab: dict[str, Any]) -> str:
-    lines = ["| scenario | variant | runs | thesis table | training success (thesis) | "
-             "last greedy evaluation: success / return / steps | test: success (thesis) | "
-             "test return (thesis) | test steps (thesis) |",
-             "|---|---|---|---|---|---|---|---|---|"]
+    lines = []
+    if tab["rows"]:
+        lines += ["| scenario | variant | runs | thesis table | training success (thesis) | "
+                  "last greedy evaluation: success / return / steps | test: success (thesis) | "
+                  "test return (thesis) | test steps (thesis) |",
+                  "|---|---|---|---|---|---|---|---|---|"]
     for r in tab["rows"]:
         th = r["thesis"]
         lines.append(
@@ -429,6 +485,26 @@ def markdown(tab: dict[str, Any]) -> str:
             f"({_thesis_cell(th, 'test_success_rate', True)}) | "
             f"{_cell(r['test_mean_return'])} ({_thesis_cell(th, 'test_mean_return')}) | "
             f"{_cell(r['test_mean_steps'])} ({_thesis_cell(th, 'test_mean_steps')}) |")
+    if tab.get("tests"):
+        lines += ([""] if lines else []) + [
+            "Greedy tests (`counterdrone evaluate --out`):", "",
+            "| checkpoint | scenario | sensors | episodes | thesis table | success (thesis) | "
+            "return (thesis) | steps | time to catch best / median / worst, s | crashes |",
+            "|---|---|---|---|---|---|---|---|---|---|"]
+        for t in tab["tests"]:
+            th = t["thesis"]
+            ttc = t["time_to_catch_s"] or {}
+            times = " / ".join("-" if ttc.get(k) is None else f"{ttc[k]:g}"
+                               for k in ("best", "median", "worst"))
+            crashes = ", ".join(f"{n} {c}" for c, n in sorted(
+                t["crash_categories"].items(), key=lambda kv: -kv[1])) or "-"
+            lines.append(
+                f"| {Path(t['checkpoint']).name} | {t['scenario']} | {t['sensors'] or '-'} | "
+                f"{t['episodes']} | {th['table'] if th else '-'} | "
+                f"{100 * t['success_rate']:.0f} % "
+                f"({_thesis_cell(th, 'test_success_rate', True)}) | "
+                f"{t['mean_return']:.2f} ({_thesis_cell(th, 'test_mean_return')}) | "
+                f"{t['mean_steps']:.2f} | {times} | {crashes} |")
     if tab["transfer"]:
         lines += ["", "| run | transferred from | jump-start (curve) | time to threshold "
                       "shorter | last curve point: scratch / transfer |", "|---|---|---|---|---|"]
@@ -446,13 +522,15 @@ def write_report(paths: Sequence[Path], out: Path) -> dict[str, Any]:
     ``{"figures": [PATH...], "tables": {...}}`` (also ``out/report.json``)."""
     from agents.checkpoint import atomic_write_json, atomic_write_text
 
-    runs = [Run(p) for p in find_runs(paths)]
+    run_paths, test_files = find_inputs(paths)
+    runs = [Run(p) for p in run_paths]
     out.mkdir(parents=True, exist_ok=True)
     figures: list[str] = []
     for r in runs:
         figures += [str(p) for p in run_figures(r, out / r.name)]
     figures += [str(p) for p in comparison_figures(runs, out)]
     tab = tables(runs)
+    tab["tests"] = test_rows(test_files)
     atomic_write_text(out / "tables.md", markdown(tab))
     index = jsonable({"figures": figures, "tables": tab})
     atomic_write_json(out / "report.json", index)

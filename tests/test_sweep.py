@@ -183,6 +183,34 @@ def test_report_of_a_folder_without_runs_is_an_error(tmp_path: Path) -> None:
         write_report([tmp_path], tmp_path / "out")
 
 
+def test_report_tabulates_greedy_tests_written_by_evaluate(tmp_path: Path) -> None:
+    """`evaluate --out` writes the test a results table is drawn from; `report` puts each
+    test beside the thesis' figure for its preset, with the numbers the file holds."""
+    from scenarios.cli import main
+
+    tests = tmp_path / "tests"
+    for preset in ("thesis/ch7-3d-stationary", "thesis/ch7-3d-obstacle"):
+        assert main(["evaluate", "pretrained:ch7-drl3d", "--scenario", preset, "--episodes",
+                     "2", "--out", str(tests / f"{preset.split('/')[1]}.json")]) == 0
+    (tests / "notes.json").write_text('{"not": "a test"}')  # ignored inside a folder
+    index = write_report([tests], tmp_path / "out")
+    rows = index["tables"]["tests"]
+    assert [r["scenario"] for r in rows] == ["thesis/ch7-3d-obstacle",
+                                            "thesis/ch7-3d-stationary"]
+    for r in rows:
+        written = json.loads(Path(r["file"]).read_text())
+        assert r["episodes"] == 2 and r["success_rate"] == written["success_rate"]
+        assert r["mean_return"] == written["mean_return"]
+        assert r["checkpoint"].endswith("ch7-drl3d.pt")
+    assert rows[0]["thesis"]["test_success_rate"] == 0.72  # Table VII-4
+    md = (tmp_path / "out" / "tables.md").read_text()
+    line = next(x for x in md.splitlines() if "thesis/ch7-3d-obstacle" in x)
+    assert f"{100 * rows[0]['success_rate']:.0f} % (72 %)" in line
+    assert f"{rows[0]['mean_return']:.2f}" in line
+    with pytest.raises(ReportError, match="not a greedy test"):
+        write_report([tests / "notes.json"], tmp_path / "out2")
+
+
 def _ray_bin() -> str:
     return str(Path(sys.executable).with_name("ray"))
 
