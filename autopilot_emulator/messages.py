@@ -188,18 +188,13 @@ class NavState(enum.Enum):
             sub = SUB_POSCTL_SLOW if sub == SUB_POSCTL_SLOW else SUB_POSCTL_POSCTL
         elif main != MAIN_AUTO:
             sub = 0
-        for state in cls:
-            if state.value == (main, sub):
-                return state
-        return None
+        return cls._value2member_map_.get((main, sub))  # type: ignore[return-value]
 
     @classmethod
     def from_custom_mode(cls, custom_mode: int) -> NavState | None:
         main, sub = (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
-        for state in cls:
-            if state.value == (main, sub):
-                return state
-        return cls.from_px4(main, sub)
+        state = cls._value2member_map_.get((main, sub))
+        return state if state is not None else cls.from_px4(main, sub)  # type: ignore[return-value]
 
 
 _PX4_NAMES = {
