@@ -80,6 +80,12 @@ def make_station(tmp_path: Path) -> Iterator[Callable[..., PilotStation]]:
         st.stop_thread()
 
 
+HANG_S = 120.0
+"""How long a wait may take before the test calls it a hang. Every wait here is for an event
+(a message handled, a mode entered, simulated time passed), never a wall-clock interval being
+long enough: a loaded machine only takes longer; the limit fails only what stopped answering."""
+
+
 def wait_for(cond: Callable[[], Any], timeout_s: float, what: str) -> Any:
     end = time.monotonic() + timeout_s
     while time.monotonic() < end:
@@ -90,7 +96,7 @@ def wait_for(cond: Callable[[], Any], timeout_s: float, what: str) -> Any:
     raise AssertionError(f"timed out waiting for {what}")
 
 
-def wait_js(page: Page, expr: str, timeout_s: float = 20.0) -> Any:
+def wait_js(page: Page, expr: str, timeout_s: float = HANG_S) -> Any:
     """Poll a page expression from here (Playwright's polling evaluates through eval in the
     page, which the station's Content-Security-Policy rightly refuses)."""
     return wait_for(lambda: page.evaluate(expr), timeout_s, expr)
@@ -112,9 +118,9 @@ def open_page(browser: Browser, st: PilotStation, gamepad: bool) -> Page:
 
 
 def start_episode(page: Page, st: PilotStation) -> None:
-    wait_for(lambda: st.sticks_forwarded > 5, 10, "sticks from the page")
+    wait_for(lambda: st.sticks_forwarded > 5, HANG_S, "sticks from the page")
     page.click("#start")
-    wait_for(lambda: st.runner.phase == "running", 10, "the episode to run")
+    wait_for(lambda: st.runner.phase == "running", HANG_S, "the episode to run")
 
 
 def test_canvas_shows_the_camera_frame(browser: Browser, make_station: Callable[..., PilotStation]
@@ -139,7 +145,7 @@ def test_canvas_shows_the_camera_frame(browser: Browser, make_station: Callable[
     assert 10 * math.log10(255.0 ** 2 / mse) >= 30.0
     assert canvas.std() > 10  # a real scene, not a blank canvas
     # The page reports each frame drawn: the station measures render-to-draw latency.
-    wait_for(lambda: len(st.frame_latency_ms) >= 3, 5, "drawn reports")
+    wait_for(lambda: len(st.frame_latency_ms) >= 3, HANG_S, "drawn reports")
     page.close()
 
 
@@ -150,28 +156,33 @@ def test_gamepad_throttle_up_climbs_in_altctl(browser: Browser,
     start_episode(page, st)
     ep = endpoint(st)
     cmd = ep.commander
-    wait_for(lambda: cmd.nav_state is NavState.ALTCTL, 5, "ALTCTL")
-    time.sleep(0.5)
+    wait_for(lambda: cmd.nav_state is NavState.ALTCTL, HANG_S, "ALTCTL")
+    t_altctl = st.runner.sim_time_s
+    wait_for(lambda: st.runner.sim_time_s >= t_altctl + 0.5, HANG_S, "0.5 s simulated in ALTCTL")
     alt0 = st.link.telemetry.rel_alt_m
     assert abs(alt0 - 4.0) < 0.3  # centred throttle in ALTCTL holds the start altitude
     handled0 = ep.handled.get("MANUAL_CONTROL", 0)
+    page_ms0, page_sent0 = page.evaluate("[performance.now(), window.station.sticksSent]")
     page.evaluate("window.__pad.axes[1] = -1.0")  # left stick full up: throttle 100 %
-    wait_for(lambda: st.link.telemetry.rel_alt_m > alt0 + 2.0, 10, "the climb")
+    wait_for(lambda: st.link.telemetry.rel_alt_m > alt0 + 2.0, HANG_S, "the climb")
     assert cmd.nav_state is NavState.ALTCTL
-    # The sticks reached the endpoint as MANUAL_CONTROL (z 1000: full throttle, PX4's range).
+    # The sticks reached the endpoint as MANUAL_CONTROL (z 1000: full throttle, PX4's range),
+    # and keep coming (a count, not a rate: a loaded machine only delays them).
     assert ep.handled["MANUAL_CONTROL"] > handled0
-    # Wall clock: the rate the station sends at. Its cap (the token bucket's 50/s) holds on
-    # any machine; the page's 40 Hz keep-alive runs on browser timers that a loaded machine
-    # delays, so the lower bound only says the sticks keep coming.
-    sent = list(st.link.manual_sent_at)[-100:]
-    assert 5.0 <= (len(sent) - 1) / (sent[-1] - sent[0]) <= 52.0
+    wait_for(lambda: ep.handled["MANUAL_CONTROL"] >= handled0 + 20, HANG_S,
+             "20 MANUAL_CONTROL handled since the climb began")
+    # The page's token bucket caps what it sends at 50/s and a burst of 2, on the page's own
+    # clock (performance.now, read with the count in one evaluate): an inequality that no
+    # load can break, as a rate measured on another clock (the station's) could.
+    page_ms1, page_sent1 = page.evaluate("[performance.now(), window.station.sticksSent]")
+    assert page_sent1 - page_sent0 <= 2 + 50.0 * (page_ms1 - page_ms0) / 1000.0
     sticks = cmd._manual
     assert sticks is not None and sticks.throttle == 1.0 and sticks.pitch == 0.0
     page.close()
-    wait_for(lambda: st.runner.phase == "ended", 10, "the episode to end")
-    # In the episode's .tlog: MANUAL_CONTROL from the station, sysid 255, about 40 Hz of
-    # simulated time (stamped at the endpoint's 50 Hz polls of a real-time simulation that
-    # a loaded machine delays: a wider band than the sending rate's above).
+    wait_for(lambda: st.runner.phase == "ended", HANG_S, "the episode to end")
+    # In the episode's .tlog: MANUAL_CONTROL from the station, sysid 255, each one the
+    # endpoint handled, stamped in simulated time (no rate asserted: messages per simulated
+    # second depend on how well a loaded machine keeps the simulation real-time).
     tlog = st.runner.folder / "episode-0001.tlog"
     from pymavlink.dialects.v20 import common as mavlink
     dec = mavlink.MAVLink(None)
@@ -179,10 +190,12 @@ def test_gamepad_throttle_up_climbs_in_altctl(browser: Browser,
     mc = [(t, m) for t, f in read_records(tlog) for m in [dec.decode(bytearray(f))]
           if m.get_type() == "MANUAL_CONTROL"]
     assert {m.get_srcSystem() for _, m in mc} == {255}
+    assert len(mc) == ep.handled["MANUAL_CONTROL"]  # every one handled is logged
     assert any(m.z == 1000 for _, m in mc)
-    flying = [t for t, _ in mc if t > mc[0][0]]  # the countdown's all stand at t = 0
-    span = (flying[-1] - flying[0]) / 1e6
-    assert 5.0 <= (len(flying) - 1) / span <= 100.0  # sim time of a real-time run: load-bound
+    stamps = [t for t, _ in mc]
+    assert stamps == sorted(stamps)
+    flying = [t for t in stamps if t > stamps[0]]  # the countdown's all stand at t = 0
+    assert len(flying) >= 20  # at least those handled during and after the climb
 
 
 def test_keyboard_sticks(browser: Browser, make_station: Callable[..., PilotStation]) -> None:
@@ -191,20 +204,32 @@ def test_keyboard_sticks(browser: Browser, make_station: Callable[..., PilotStat
     page.focus("body")
     page.keyboard.down("ArrowUp")  # pitch forward, half deflection
     start_episode(page, st)
-    cmd = endpoint(st).commander
-    wait_for(lambda: cmd._manual is not None and cmd._manual.pitch == 0.5, 5, "pitch 0.5")
+    ep = endpoint(st)
+    cmd = ep.commander
+    wait_for(lambda: cmd._manual is not None and cmd._manual.pitch == 0.5, HANG_S, "pitch 0.5")
     page.keyboard.up("ArrowUp")
-    wait_for(lambda: cmd._manual.pitch == 0.0, 5, "pitch centred")
+    wait_for(lambda: cmd._manual.pitch == 0.0, HANG_S, "pitch centred")
+    hover = cmd._manual.throttle
     page.keyboard.down("w")  # throttle ramps up from the hover value and stays there
-    time.sleep(0.6)
+    wait_for(lambda: cmd._manual.throttle > 0.6, HANG_S, "throttle up")
     page.keyboard.up("w")
-    wait_for(lambda: cmd._manual.throttle > 0.6, 5, "throttle up")
-    time.sleep(0.3)
-    t = cmd._manual.throttle
-    time.sleep(0.3)
-    assert cmd._manual.throttle == t  # no spring on the throttle
+    # The throttle the page holds once W is up: the sticks of a message it sent after the
+    # key-up (keyboard is the page script's own; sticksSent counts what it sent).
+    wait_js(page, "!keyboard.down.has('w')")
+    sent0 = page.evaluate("window.station.sticksSent")
+    wait_js(page, f"window.station.sticksSent > {sent0}")
+    z = page.evaluate("window.station.lastSticks.z")
+    assert z > 600 and z / 1000.0 > hover
+    wait_for(lambda: cmd._manual.throttle == z / 1000.0, HANG_S, "the throttle left at z")
+    # No spring on the throttle: it stays where W left it over the next 20 MANUAL_CONTROL the
+    # endpoint handles (counted, not timed).
+    handled0 = ep.handled["MANUAL_CONTROL"]
+    wait_for(lambda: ep.handled["MANUAL_CONTROL"] >= handled0 + 20, HANG_S,
+             "20 more MANUAL_CONTROL")
+    assert cmd._manual.throttle == z / 1000.0
+    assert page.evaluate("window.station.lastSticks.z") == z
     page.keyboard.down("ArrowLeft")
-    wait_for(lambda: cmd._manual.roll == -0.5, 5, "roll left")
+    wait_for(lambda: cmd._manual.roll == -0.5, HANG_S, "roll left")
     assert sum(st.rejected.values()) == 0
     page.close()
 
@@ -215,17 +240,27 @@ def test_closing_the_page_triggers_rc_loss_failsafe(
     page = open_page(browser, st, gamepad=True)
     start_episode(page, st)
     cmd = endpoint(st).commander
-    wait_for(lambda: cmd.nav_state is NavState.ALTCTL, 5, "ALTCTL")
-    time.sleep(0.5)
+    wait_for(lambda: cmd.nav_state is NavState.ALTCTL, HANG_S, "ALTCTL")
+    # Half a simulated second flown on the page's sticks, at least 3 of them logged, before
+    # the page goes.
+    t_altctl = st.runner.sim_time_s
+    episode = st.runner.episode
+    assert episode is not None
+    wait_for(lambda: st.runner.sim_time_s >= t_altctl + 0.5 and len(episode.sticks) >= 3
+             and episode.sticks[-1][0] > episode.sticks[0][0], HANG_S, "sticks in flight")
     page.close()
-    wait_for(lambda: cmd.failsafe == "manual control lost", 5, "the RC-loss failsafe")
+    wait_for(lambda: cmd.failsafe == "manual control lost", HANG_S, "the RC-loss failsafe")
     assert cmd.nav_state is not NavState.ALTCTL  # NAV_RCL_ACT took over
-    wait_for(lambda: st.runner.phase == "ended", 5, "the episode to end")
+    wait_for(lambda: st.runner.phase == "ended", HANG_S, "the episode to end")
     summary = json.loads((st.runner.folder / "episode-0001.json").read_text())
     assert summary["outcome"] == "rc_loss"
     assert summary["mode"] == "altctl" and summary["pilot"] == "pilot"
-    assert summary["sticks"]["samples"] and summary["path"]["samples"]
-    assert 5.0 <= summary["sticks"]["rate_hz"] <= 100.0  # in simulated time, as the tlog
+    samples = summary["sticks"]["samples"]
+    assert len(samples) >= 3 and summary["path"]["samples"]
+    # Their rate in simulated time, as the tlog's (its value is the load's: a real-time
+    # simulation that a loaded machine delays; what is checked is how it is worked out).
+    span = samples[-1][0] - samples[0][0]
+    assert span > 0 and summary["sticks"]["rate_hz"] == round((len(samples) - 1) / span, 2)
     board = json.loads((st.runner.folder / "scoreboard.json").read_text())
     assert board["episodes"] == 1 and board["caught"] == 0 and board["best"] == []
 
@@ -282,7 +317,12 @@ def test_bad_messages_dropped_and_counted(make_station: Callable[..., PilotStati
                     await ws.send_str(bad)
                 await ws.send_bytes(b"\x00" * 100)
                 await ws.send_str(json.dumps({"t": "sticks", "x": 0, "y": 0, "z": 500, "r": 0}))
-                await asyncio.sleep(0.5)
+                # The station handles a page's messages in order: once the valid one last
+                # is forwarded, every bad one before it has been counted.
+                end = asyncio.get_running_loop().time() + HANG_S
+                while st.link.manual_sent < 1:
+                    assert asyncio.get_running_loop().time() < end, "the valid sticks"
+                    await asyncio.sleep(0.01)
         return dict(st.rejected)
 
     rejected = run_async(run)
@@ -512,7 +552,7 @@ def test_rc_transmitter_through_the_calibration_page(
     cmd = endpoint(st).commander
     page.evaluate("window.__pad.axes = [0.5, 0, -1, 0, 0, 0, 0, 0]")  # AETR: roll right, thr 0
     wait_for(lambda: cmd._manual is not None and cmd._manual.roll == 0.5
-             and cmd._manual.throttle == 0.0, 5, "AETR defaults")
+             and cmd._manual.throttle == 0.0, HANG_S, "AETR defaults")
     page.close()
 
     cal = context.new_page()
@@ -527,7 +567,10 @@ def test_rc_transmitter_through_the_calibration_page(
     cal.click("#range")
     for v in (-0.8, 0.9, 0.05):
         cal.evaluate(f"window.__pad.axes = [{v}, {v}, {v}, {v}, 0, 0, 0, 0]")
-        time.sleep(0.2)
+        # Until the page's refresh has read these axes (it shows them raw, in the same pass
+        # that captures the range).
+        wait_js(cal, "document.getElementById('raw').textContent === "
+                     f"'{' '.join([f'{v:.2f}'] * 4 + ['0.00'] * 4)}'")
     cal.click("#range")
     cal.click("#save")
     saved = json.loads(cal.evaluate(
@@ -544,7 +587,7 @@ def test_rc_transmitter_through_the_calibration_page(
     # half way to its top.
     page.evaluate("window.__pad.axes = [0.9, -0.8, 0.05, 0.475, 0, 0, 0, 0]")
     wait_for(lambda: (cmd._manual.throttle, cmd._manual.pitch, cmd._manual.roll,
-                      cmd._manual.yaw) == (1.0, 1.0, 0.0, 0.5), 5, "the calibrated sticks")
+                      cmd._manual.yaw) == (1.0, 1.0, 0.0, 0.5), HANG_S, "the calibrated sticks")
     context.close()
 
 
