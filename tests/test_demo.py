@@ -41,17 +41,44 @@ def test_world_channel_over_udp():
     tx = WorldPublisher(f"udpout:127.0.0.1:{port}")
     tx.open()
     img = np.zeros((144, 256), np.uint8)
-    for k in range(3):
-        tx.send(encode(float(k), (0.0,) * 6, 100.0, img, []))
+    frames = [encode(float(k), (0.0,) * 6, 100.0, img, []) for k in range(3)]
+    for data in frames:
+        tx.send(data)
+    rx.sock.sendto(b"junk", ("127.0.0.1", port))
+    # Until all four datagrams have arrived (loopback delivers them in order; when they are
+    # queued depends on the machine's load): each latest() returns the newest it drained.
     import time
 
-    time.sleep(0.05)
-    rx.sock.sendto(b"junk", ("127.0.0.1", port))
-    time.sleep(0.05)
-    f = rx.latest()
-    assert f is not None and f.time_s == 2.0 and rx.bad == 1
+    seen: list[float] = []
+    deadline = time.monotonic() + 60.0  # a guard against a hang, not a speed bound
+    while not (seen and seen[-1] == 2.0 and rx.bad == 1):
+        assert time.monotonic() < deadline, (seen, rx.bad)
+        f = rx.latest()
+        if f is not None:
+            seen.append(f.time_s)
+        time.sleep(0.001)
+    assert seen == sorted(set(seen)) and rx.bad == 1
+    assert rx.latest() is None  # nothing left behind
     tx.close()
     rx.close()
+
+    # latest() drains the queue to the newest frame, counting what does not decode: on a
+    # socket that holds them all at once (a stub, so no timing decides what is queued).
+    class Queued:
+        def __init__(self, datagrams: list[bytes]) -> None:
+            self.datagrams = datagrams
+
+        def recv(self, _n: int) -> bytes:
+            if not self.datagrams:
+                raise BlockingIOError
+            return self.datagrams.pop(0)
+
+    stub = WorldReceiver("udpin:127.0.0.1:0")
+    stub.sock.close()
+    stub.sock = Queued([frames[0], frames[1], b"junk", frames[2]])  # type: ignore[assignment]
+    f = stub.latest()
+    assert f is not None and f.time_s == 2.0 and stub.bad == 1 and not stub.sock.datagrams
+    assert stub.latest() is None
     with pytest.raises(ValueError, match="udpout"):
         WorldPublisher("udpin:127.0.0.1:1")
 

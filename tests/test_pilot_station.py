@@ -398,7 +398,7 @@ def fly_scripted_pilot(st: PilotStation) -> None:
             task = asyncio.create_task(receive())
             started = False
             t0 = time.monotonic()
-            while time.monotonic() - t0 < 120.0:
+            while time.monotonic() - t0 < 600.0:  # a hang guard: the episode ends by 90 s sim
                 await asyncio.sleep(0.025)
                 if not hello or "target_distance_m" not in hud:
                     continue
