@@ -29,6 +29,23 @@ def free_udp_port() -> int:
         return int(s.getsockname()[1])
 
 
+HANG_S = 120.0
+"""A limit on waits for an event (a datagram, a socket bound) that fails only a hang: a loaded
+machine takes longer, never fails on it."""
+
+
+def udp_port_bound(port: int) -> bool:
+    """Whether some socket of this machine is bound to UDP ``port`` (Linux's /proc/net)."""
+    for table in ("/proc/net/udp", "/proc/net/udp6"):
+        try:
+            rows = Path(table).read_text().splitlines()[1:]
+        except OSError:
+            continue
+        if any(int(row.split()[1].rsplit(":", 1)[1], 16) == port for row in rows):
+            return True
+    return False
+
+
 def psnr(a: np.ndarray, b: np.ndarray) -> float:
     mse = float(np.mean((a.astype(float) - b.astype(float)) ** 2))
     return math.inf if mse == 0 else 10 * math.log10(255.0 ** 2 / mse)
@@ -44,7 +61,7 @@ def test_station_rtp_video_decodes_back_to_its_frames(tmp_path: Path) -> None:
 
     def receive() -> None:  # QGC's side: udpsrc ! rtph264depay ! decode, here FFmpeg's
         try:
-            with av.open(str(sdp_file), format="sdp", timeout=(20.0, 5.0),
+            with av.open(str(sdp_file), format="sdp", timeout=(HANG_S, HANG_S),
                          options={"protocol_whitelist": "file,udp,rtp"}) as c:
                 for frame in c.decode(video=0):
                     decoded.append(frame.to_ndarray(format="rgb24"))
@@ -55,18 +72,23 @@ def test_station_rtp_video_decodes_back_to_its_frames(tmp_path: Path) -> None:
 
     rx = threading.Thread(target=receive)
     rx.start()
-    time.sleep(1.0)  # the receiver's socket is bound before the first datagram
+    # The receiver's socket is bound before the first datagram is sent.
+    end = time.monotonic() + HANG_S
+    while not udp_port_bound(port):
+        assert time.monotonic() < end and rx.is_alive(), (errors, "the receiver never bound")
+        time.sleep(0.01)
     st = PilotStation(StationConfig(scenario="thesis/ch7-3d-stationary", out_dir=tmp_path,
                                     urls=()), resolve, port=0)
     line = st.add_video(f"udp://127.0.0.1:{port}")
     assert f"127.0.0.1:{port}" in line
     st.start_in_thread()
     try:
-        rx.join(timeout=30.0)
+        rx.join(timeout=HANG_S)
         sent = list(st.recent_frames)
     finally:
         st.stop_thread()
     assert not errors, errors
+    assert not rx.is_alive(), f"{len(decoded)} frames decoded in {HANG_S:g} s: hung"
     assert len(decoded) >= want
     assert decoded[0].shape == sent[0].rgb.shape == (144, 256, 3)
     # Each decoded frame is one the station rendered, to within H.264's loss.
@@ -80,7 +102,7 @@ def _qgc(port: int) -> Any:
     return conn
 
 
-def _wait(conn: Any, kind: str, timeout: float = 5.0, **match: Any) -> Any:
+def _wait(conn: Any, kind: str, timeout: float = HANG_S, **match: Any) -> Any:
     end = time.monotonic() + timeout
     while time.monotonic() < end:
         msg = conn.recv_match(type=kind, blocking=True, timeout=0.2)
