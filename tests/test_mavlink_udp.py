@@ -32,6 +32,11 @@ BIN = Path(sys.executable).parent
 CLIENTS = Path(__file__).resolve().parent / "clients"
 
 
+HANG_S = 120.0
+"""The limit of a wait for an event (a banner, an answer, an exit): a guard against a hang,
+never a speed bound (a loaded machine's real-time bridge only answers later)."""
+
+
 def free_udp_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))
@@ -47,7 +52,7 @@ class BridgeProcess:
             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         assert self.proc.stdout is not None
         self.banner: list[str] = []
-        deadline = time.monotonic() + 30.0
+        deadline = time.monotonic() + HANG_S
         while time.monotonic() < deadline:
             line = self.proc.stdout.readline()
             if not line:
@@ -59,7 +64,7 @@ class BridgeProcess:
 
     def stop(self) -> dict[str, Any]:
         self.proc.send_signal(signal.SIGINT)
-        out, _ = self.proc.communicate(timeout=20)
+        out, _ = self.proc.communicate(timeout=HANG_S)
         assert self.proc.returncode == 0, out
         return dict(json.loads(out.strip().splitlines()[-1]))
 
@@ -78,7 +83,9 @@ def bridge(args: list[str], cwd: Path) -> Iterator[BridgeProcess]:
         b.kill()
 
 
-def run_client(script: str, *args: str, timeout_s: float = 150.0) -> dict[str, Any]:
+def run_client(script: str, *args: str, timeout_s: float = 600.0) -> dict[str, Any]:
+    """Run a client of tests/clients; ``timeout_s`` guards a hang (its waits are for events
+    and simulated time, each within its own HANG_S)."""
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     done = subprocess.run([sys.executable, str(CLIENTS / script), *args], cwd=ROOT, env=env,
                           capture_output=True, text=True, timeout=timeout_s)
@@ -91,19 +98,25 @@ def test_bridge_banner_and_bad_arguments(tmp_path: Path) -> None:
     with bridge(["--mavlink", f"udpin:127.0.0.1:{port}", "--duration", "0.5"], tmp_path) as b:
         assert any(f"udpin:127.0.0.1:{port}" in line and "listens" in line
                    for line in b.banner)
-        out, _ = b.proc.communicate(timeout=20)  # --duration: stops by itself
+        out, _ = b.proc.communicate(timeout=HANG_S)  # --duration: stops by itself
         assert json.loads(out.strip().splitlines()[-1])["sim_time_s"] == pytest.approx(0.5)
     with bridge(["--mavlink", f"udpin:127.0.0.1:{port}", "--duration", "4", "--speed", "4"],
                 tmp_path) as b:
         t = time.monotonic()  # from the banner: 4 s simulated at x4 is 1 s of wall clock
-        out, _ = b.proc.communicate(timeout=20)
+        out, _ = b.proc.communicate(timeout=HANG_S)
         wall = time.monotonic() - t
     assert json.loads(out.strip().splitlines()[-1])["sim_time_s"] == pytest.approx(4.0)
-    assert wall > 0.95, wall  # paced by the wall clock (never faster; slower under load)
+    # Real-time pacing is a wall-clock behaviour, so it is checked on the wall clock, from
+    # below only: a paced bridge is never faster than x4 and a loaded machine only makes it
+    # slower (no upper bound is asserted). The clock starts after the banner is printed and
+    # stops after the bridge's teardown (about 0.3 s: 1.3 s measured on an idle machine), so
+    # only a read of the banner that this process was kept from for more than that could
+    # fail it. An unpaced bridge took 0.46 s for the same 4 s on the same machine.
+    assert wall > 0.95, wall
     for bad in (["--mavlink", "tcp:1.2.3.4:5"], ["--signing-key", "abc"],
                 ["--scenario", "nope"], ["--sensors", "nope"]):
         done = subprocess.run([str(BIN / "counterdrone"), "bridge", *bad], cwd=tmp_path,
-                              capture_output=True, text=True, timeout=30)
+                              capture_output=True, text=True, timeout=HANG_S)
         assert done.returncode == 2, (bad, done.stdout, done.stderr)
     assert "unknown profile 'nope'" in done.stderr, done.stderr
 
@@ -193,7 +206,7 @@ def test_mavsdk_on_gps_sensors_injects_gps_failure_and_lands(tmp_path: Path) -> 
     assert seen["inject_with_param_back_at_0"] == "DENIED"
     assert seen["inject_after_enable"] == "SUCCESS"
     # The reaction, seen by MAVSDK: health's global position at once, LAND, landed, disarmed.
-    assert seen["wall_global_position_not_ok_s"] < seen["wall_land_s"]
+    assert seen["reaction_order"] == ["global_position_not_ok", "land"], seen
     assert seen["gps_after_failure"]["fix_type"] in ("NO_GPS", "NO_FIX")
     assert seen["in_air_at_end"] is False and seen["armed_at_end"] is False
     assert seen["landed_state_at_end"] == "ON_GROUND"
@@ -296,33 +309,43 @@ def test_signing_rejects_unsigned_frames_over_udp(tmp_path: Path) -> None:
             unsigned.heartbeat()
             unsigned.command(mavlink.MAV_CMD_REQUEST_MESSAGE,
                              mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
+        # No answer to unsigned frames: a negative wait (a late ACK that a loaded machine let
+        # slip past this second would still fail the exact counts of the summary below).
         assert unsigned.wait("COMMAND_ACK", 1.0) is None
         signed = UdpClient(port, key)
         signed.heartbeat()
         signed.command(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
-        ack = signed.wait("COMMAND_ACK", 2.0)
+        ack = signed.wait("COMMAND_ACK", HANG_S)
         assert ack is not None and ack.result == 0
-        hb = signed.wait("HEARTBEAT", 2.0)
+        hb = signed.wait("HEARTBEAT", HANG_S)
         assert hb is not None and hb.get_signed()
         summary = b.stop()
     assert summary["rejected"] == {"bad_signature": 6}
     assert summary["acks"] == {"MAV_RESULT_ACCEPTED": 1}
 
 
+BURST_WINDOW = 100
+"""Frames of the burst between two PING round trips: 100 small datagrams take well under
+Linux's default 208 KiB receive buffer (the bridge asks for 1 MiB)."""
+
+
 def test_burst_and_bad_input_over_udp_keep_it_flying(tmp_path: Path) -> None:
     """Bad frames of every kind, then 100,000 messages paced at up to 20,000/s: the drone
     holds its hover, every bad frame is counted, and a command afterwards is answered. How fast
     the answer comes is printed (a speed figure, not asserted: it varies with the machine's
-    load)."""
+    load). The burst goes in windows of BURST_WINDOW, each followed by a PING whose echo is
+    awaited: no more than a window is ever queued in the bridge's socket, so the kernel drops
+    none however slowly a loaded machine's bridge reads, and the counts below are of what the
+    bridge was sent, not of what a machine's speed let through."""
     port = free_udp_port()
     with bridge(["--mavlink", f"udpin:127.0.0.1:{port}"], tmp_path) as b:
         c = UdpClient(port)
         c.heartbeat()
         c.command(ARM, 1.0)
-        assert c.wait("COMMAND_ACK", 3.0, command=ARM).result == 0
+        assert c.wait("COMMAND_ACK", HANG_S, command=ARM).result == 0
         c.conn.mav.command_long_send(1, 1, mavlink.MAV_CMD_NAV_TAKEOFF, 0, *([math.nan] * 6),
                                      GeoOrigin().alt_m + 3.0)
-        assert c.wait("COMMAND_ACK", 3.0, command=mavlink.MAV_CMD_NAV_TAKEOFF).result == 0
+        assert c.wait("COMMAND_ACK", HANG_S, command=mavlink.MAV_CMD_NAV_TAKEOFF).result == 0
         # Climb to 3 m and settle in LOITER: waited for on the vehicle's own telemetry (a
         # loaded machine's real-time bridge gets there later); 120 s only guards a hang.
         before = None
@@ -354,6 +377,10 @@ def test_burst_and_bad_input_over_udp_keep_it_flying(tmp_path: Path) -> None:
             while sent < target:
                 sock.sendto(frames[sent % len(frames)], dest)
                 sent += 1
+                if sent % BURST_WINDOW == 0:  # the bridge has read the window: the next one
+                    seq = sent // BURST_WINDOW
+                    c.conn.mav.ping_send(seq, seq, 0, 0)
+                    assert c.wait("PING", HANG_S, seq=seq) is not None, "no PING echo"
             time.sleep(0.0005)
         c.drain()
         latencies = []
@@ -367,7 +394,7 @@ def test_burst_and_bad_input_over_udp_keep_it_flying(tmp_path: Path) -> None:
             assert ack is not None and ack.result == 0
             latencies.append(time.perf_counter() - t)
         c.drain()
-        after = c.wait("LOCAL_POSITION_NED", 10.0)
+        after = c.wait("LOCAL_POSITION_NED", HANG_S)
         summary = b.stop()
     print(f"ACK latencies after the burst {latencies}, sent {sent}, rejected "
           f"{summary['rejected_total']}, handled {summary['handled']}")

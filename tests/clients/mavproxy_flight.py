@@ -26,6 +26,11 @@ from sim_bridge.frames import GeoOrigin
 GROUND_AMSL_M = GeoOrigin().alt_m
 """Altitude of the hover scenario's origin (the GeoOrigin default), m."""
 TAKEOFF_AGL_M = 3.0
+HANG_S = 120.0
+"""The limit of each wait for a console line: a guard against a hang, not a speed bound."""
+VEHICLE_HEARD_US = "AP: GCS 255 connected"
+"""The vehicle's STATUSTEXT on the first HEARTBEAT it heard from MAVProxy (sysid 255): the
+console's commands reach it from then on (MAVProxy prints it with its AP: prefix)."""
 
 
 class Console:
@@ -51,7 +56,8 @@ class Console:
         self.proc.stdin.write(command + "\n")
         self.proc.stdin.flush()
 
-    def expect(self, text: str, timeout_s: float) -> str:
+    def expect(self, text: str, timeout_s: float = HANG_S) -> str:
+        """The next console line with ``text`` (waited for: HANG_S only guards a hang)."""
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             try:
@@ -62,6 +68,13 @@ class Console:
             if text in line:
                 return line
         raise TimeoutError(f"MAVProxy never printed {text!r}; saw: {self.transcript[-15:]}")
+
+    def expect_seen(self, text: str) -> str:
+        """A console line with ``text``, already printed or the next one."""
+        for line in self.transcript:
+            if text in line and not line.startswith(">> "):
+                return line
+        return self.expect(text)
 
     def close(self) -> None:
         if self.proc.poll() is None:
@@ -76,20 +89,20 @@ def main(port: int, state_dir: Path) -> int:
     con = Console(port, state_dir)
     seen: dict[str, str] = {}
     try:
-        seen["vehicle"] = con.expect("Detected vehicle 1:1", 20.0)
-        seen["mode"] = con.expect("Mode LOITER", 10.0)
-        time.sleep(1.0)
+        seen["vehicle"] = con.expect("Detected vehicle 1:1")
+        seen["mode"] = con.expect("Mode LOITER")
+        seen["heard_us"] = con.expect_seen(VEHICLE_HEARD_US)
         con.send("arm throttle")
-        seen["arm_ack"] = con.expect("COMPONENT_ARM_DISARM: ACCEPTED", 10.0)
-        seen["armed"] = con.expect("ARMED", 5.0)
+        seen["arm_ack"] = con.expect("COMPONENT_ARM_DISARM: ACCEPTED")
+        seen["armed"] = con.expect("ARMED")
         con.send(f"takeoff {GROUND_AMSL_M + TAKEOFF_AGL_M:g}")
-        seen["takeoff_ack"] = con.expect("NAV_TAKEOFF: ACCEPTED", 10.0)
-        seen["takeoff_mode"] = con.expect("TAKEOFF>", 10.0)  # the console prompt is the mode
-        seen["loiter_mode"] = con.expect("LOITER>", 20.0)
+        seen["takeoff_ack"] = con.expect("NAV_TAKEOFF: ACCEPTED")
+        seen["takeoff_mode"] = con.expect("TAKEOFF>")  # the console prompt is the mode
+        seen["loiter_mode"] = con.expect("LOITER>")
         con.send("long NAV_LAND")
-        seen["land_ack"] = con.expect("NAV_LAND: ACCEPTED", 10.0)
-        seen["land_mode"] = con.expect("LAND>", 10.0)
-        seen["disarmed"] = con.expect("DISARMED", 30.0)
+        seen["land_ack"] = con.expect("NAV_LAND: ACCEPTED")
+        seen["land_mode"] = con.expect("LAND>")
+        seen["disarmed"] = con.expect("DISARMED")
     finally:
         con.close()
     print(json.dumps({"ok": True, "seen": seen, "takeoff_agl_m": TAKEOFF_AGL_M}), flush=True)

@@ -9,9 +9,12 @@ by MAVSDK itself, and by the vehicle when MAVSDK's cached value is stale), arm, 
 fly offboard as ``mavsdk_flight.py`` does, read the battery again, set SYS_FAILURE_EN = 1
 with the Param plugin, inject FailureUnit.SENSOR_GPS / FailureType.OFF and record the
 reaction: the flight mode becomes LAND after EKF2_NOAID_TOUT, health's global position goes
-not-OK, the vehicle lands and disarms. Times are wall-clock seconds since the injection (the
-bridge's --speed turns them into simulated time). Prints one JSON object with what it saw as
-its last line (with ``error`` on a failure); exits non-zero at the first failure.
+not-OK, the vehicle lands and disarms. Which came first is the order MAVSDK handed them on
+(its health and flight-mode subscriptions, in the order the vehicle's messages arrived), not
+when a poll of this script noticed them (a loaded machine's late poll can see both at once);
+times are the vehicle's simulated seconds since the injection, as the script saw them. Prints
+one JSON object with what it saw as its last line (with ``error`` on a failure); exits
+non-zero at the first failure.
 """
 
 from __future__ import annotations
@@ -19,7 +22,6 @@ from __future__ import annotations
 import json
 import math
 import sys
-import time
 from typing import Any
 
 from mavsdk.plugins.failure import Failure, FailureError, FailureType, FailureUnit
@@ -60,8 +62,8 @@ def main(port: int, out: dict[str, Any]) -> int:
     tel = f.tel
     texts: list[str] = []
     tel.subscribe_status_text(lambda st, _ud: texts.append(st.text))
-    f.wait_position_and_home(30.0)
-    wait_for("a 3D fix", lambda: tel.gps_info().fix_type.value >= 3, 10.0)
+    f.wait_position_and_home()
+    wait_for("a 3D fix", lambda: tel.gps_info().fix_type.value >= 3)
     out["gps_before"] = gps(f)
     out["battery_start"] = battery(f)
     param = Param(f.system)
@@ -83,24 +85,34 @@ def main(port: int, out: dict[str, Any]) -> int:
     out["battery_in_flight"] = battery(f)
     param.set_param_int("SYS_FAILURE_EN", 1)
     out["sys_failure_en_after"] = param.get_param_int("SYS_FAILURE_EN")
-    t0 = time.monotonic()
+    order: list[str] = []  # the reactions, first of each, in the order MAVSDK handed them on
+    watching = [False]
+
+    def note(what: str) -> None:
+        if watching[0] and what not in order:
+            order.append(what)
+
+    tel.subscribe_health(lambda h, _ud: None if h.is_global_position_ok
+                         else note("global_position_not_ok"))
+    tel.subscribe_flight_mode(lambda m, _ud: note("land") if m.name == "LAND" else None)
+    t0 = f.sim_s()
+    watching[0] = True
     out["inject_after_enable"] = inject_gps(Failure(f.system))
     seen: dict[str, float] = {}
 
     def reaction() -> bool:
-        now = time.monotonic() - t0
-        if "global_position_not_ok_s" not in seen and not tel.health().is_global_position_ok:
-            seen["global_position_not_ok_s"] = now
-        if "land_s" not in seen and f.mode() == "LAND":
-            seen["land_s"] = now
-        return len(seen) == 2
+        f.mode()
+        for what in order:
+            seen.setdefault(f"sim_{what}_s", f.sim_s() - t0)
+        return len(order) == 2
 
-    wait_for("LAND and global position not OK after the GPS failure", reaction, 20.0)
-    out.update({f"wall_{k}": v for k, v in seen.items()})
+    wait_for("LAND and global position not OK after the GPS failure", reaction)
+    out["reaction_order"] = list(order)
+    out.update(seen)
     out["gps_after_failure"] = gps(f)
     wait_for("landed and disarmed",
-             lambda: (f.mode(), not tel.in_air() and not tel.armed())[1], 60.0)
-    out["wall_disarmed_s"] = time.monotonic() - t0
+             lambda: (f.mode(), not tel.in_air() and not tel.armed())[1])
+    out["sim_disarmed_s"] = f.sim_s() - t0
     out["in_air_at_end"], out["armed_at_end"] = tel.in_air(), tel.armed()
     out["landed_state_at_end"] = tel.landed_state().name
     out["battery_end"] = battery(f)
