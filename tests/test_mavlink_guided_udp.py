@@ -65,7 +65,8 @@ def test_mavsdk_goto_speed_orbit_attitude_and_global_offboard(tmp_path: Path) ->
     assert forward > 3.0 and abs(right) < 0.1 * forward
     # Body-rate offboard (set_attitude_rate): the yaw rate asked.
     assert seen["mode_in_rates"] == "OFFBOARD"
-    assert all(abs(r - 20.0) < 2.0 for r in seen["yaw_rate_deg_s"]), seen["yaw_rate_deg_s"]
+    rates = seen["yaw_rate_deg_s"]
+    assert rates and all(abs(r - 20.0) < 2.0 for r in rates), rates
     # Global-position offboard: 5 m east of home, 6 m above it, yaw 0.
     g = ned(home, seen["after_global"])
     assert g == pytest.approx((0.0, 5.0, 6.0), abs=0.3)
