@@ -570,6 +570,13 @@ def test_mission_session_replays_to_zero_deviation(tmp_path: Path) -> None:
 
 
 # -- real clients over UDP ------------------------------------------------------------------------
+def _position_at(log: dict[str, list[Any]], t: float) -> tuple[float, float]:
+    """North and east (LOCAL_POSITION_NED) of the vehicle's last position at or before the
+    tlog time ``t``."""
+    before = [m for m in log["LOCAL_POSITION_NED"] if m._timestamp <= t]
+    return before[-1].x, before[-1].y
+
+
 def test_mavsdk_mission_plugin_uploads_flies_reports_progress_and_lands(tmp_path: Path) -> None:
     from tests.test_mavlink_udp import bridge, free_udp_port, run_client
 
@@ -587,10 +594,13 @@ def test_mavsdk_mission_plugin_uploads_flies_reports_progress_and_lands(tmp_path
     currents = [c for c, _ in progress]
     assert currents == sorted(currents) and set(currents) >= {1, 2, 3, 4}
     assert "MISSION" in seen["modes"]
-    # Each corner passed within its 1 m acceptance radius (MISSION_CURRENT moved on there).
-    corners = [(20.0, 0.0), (20.0, 20.0)]
-    for (n, e), got in zip(corners, seen["corners_ned_m"][1:3], strict=True):
-        assert math.hypot(got[0] - n, got[1] - e) < 1.3, seen["corners_ned_m"]
+    # Each corner passed within its 1 m acceptance radius: where the vehicle was, in the
+    # tlog's simulated time, when it reported an item reached (not where a poll of the client
+    # found it after MAVSDK's progress report, which a loaded machine delays).
+    log = read_tlog(tlog)
+    at_reached = [_position_at(log, m._timestamp) for m in log["MISSION_ITEM_REACHED"]]
+    for n, e in [(20.0, 0.0), (20.0, 20.0)]:
+        assert min(math.hypot(pn - n, pe - e) for pn, pe in at_reached) < 1.3, at_reached
     n, e, d = seen["final_position_ned_m"]
     assert math.hypot(n - 0.0, e - 20.0) < 1.0 and d > -0.3  # landed at the last item
     assert seen["in_air_at_end"] is False
@@ -617,8 +627,13 @@ def test_mavsdk_geofence_upload_and_gf_action_return(tmp_path: Path) -> None:
     assert summary["mission_items"] == [0, 4, 0]  # the fence polygon's 4 vertices
     modes = seen["modes"]
     assert modes.index("OFFBOARD") < modes.index("RETURN_TO_LAUNCH"), modes
-    assert 15.0 <= seen["east_at_breach_m"] < 16.5  # the fence's east edge is 15 m out
-    assert seen["east_max_m"] < 19.0
+    # Where the vehicle was at the breach (its STATUSTEXT, in the tlog's simulated time) and
+    # the farthest east it went: the vehicle's own track, not a poll of the client's.
+    log = read_tlog(tlog)
+    t_breach = min(m._timestamp for m in log["STATUSTEXT"]
+                   if m.text.startswith("Geofence breached"))
+    assert 15.0 <= _position_at(log, t_breach)[1] < 16.5  # the fence's east edge is 15 m out
+    assert max(m.y for m in log["LOCAL_POSITION_NED"]) < 19.0
     n, e, d = seen["final_position_ned_m"]
     assert math.hypot(n, e) < 2.0 and d > -0.3  # back home (NAV_ACC_RAD), landed
     assert summary["armed"] is False

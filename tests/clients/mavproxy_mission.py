@@ -23,7 +23,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from mavproxy_flight import Console  # noqa: E402
+from mavproxy_flight import VEHICLE_HEARD_US, Console  # noqa: E402
 
 from sim_bridge.frames import GeoOrigin  # noqa: E402
 
@@ -57,24 +57,24 @@ def main(port: int, state_dir: Path) -> int:
     seen: dict[str, str] = {}
     t0 = time.monotonic()
     try:
-        seen["vehicle"] = con.expect("Detected vehicle 1:1", 20.0)
-        seen["mode"] = con.expect("Mode LOITER", 10.0)
-        time.sleep(1.0)
+        seen["vehicle"] = con.expect("Detected vehicle 1:1")
+        seen["mode"] = con.expect("Mode LOITER")
+        seen["heard_us"] = con.expect_seen(VEHICLE_HEARD_US)
         con.send(f"wp load {plan}")
-        seen["loaded"] = con.expect("Sent all 4 waypoints", 15.0)
-        seen["upload_ack"] = con.expect("Got MISSION_ACK: TYPE_MISSION: ACCEPTED", 10.0)
+        seen["loaded"] = con.expect("Sent all 4 waypoints")
+        seen["upload_ack"] = con.expect("Got MISSION_ACK: TYPE_MISSION: ACCEPTED")
         con.send("wp list")
-        seen["listed"] = con.expect("Saved 4 waypoints", 15.0)
+        seen["listed"] = con.expect("Saved 4 waypoints")
         con.send("arm throttle")
-        seen["armed"] = con.expect("ARMED", 10.0)
+        seen["armed"] = con.expect("ARMED")
         con.send("mode AUTO")
-        seen["mode_auto"] = con.expect("Unknown mode", 5.0)
+        seen["mode_auto"] = con.expect("Unknown mode")
         con.send("long DO_SET_MODE 1 4 4")
-        seen["mode_ack"] = con.expect("DO_SET_MODE: ACCEPTED", 10.0)
-        seen["mission_mode"] = con.expect("MISSION>", 10.0)
-        seen["waypoint_3"] = con.expect("waypoint 3", 60.0)
-        seen["landed"] = con.expect("Landing detected", 60.0)
-        seen["disarmed"] = con.expect("DISARMED", 30.0)
+        seen["mode_ack"] = con.expect("DO_SET_MODE: ACCEPTED")
+        seen["mission_mode"] = con.expect("MISSION>")
+        seen["waypoint_3"] = con.expect("waypoint 3")
+        seen["landed"] = con.expect("Landing detected")
+        seen["disarmed"] = con.expect("DISARMED")
     finally:
         con.close()
     listed = [line for line in con.transcript

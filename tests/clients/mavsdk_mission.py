@@ -72,7 +72,7 @@ def fly_mission(f: Flight, out: dict[str, Any]) -> None:
     mission.subscribe_mission_progress(
         lambda p, _ud: progress.append([p.current, p.total]))
     f.act.arm()
-    wait_for("armed", f.tel.armed, 5.0)
+    wait_for("armed", f.tel.armed)
     mission.start_mission()
     corners: list[list[float]] = []
     seen = {-1}
@@ -84,9 +84,9 @@ def fly_mission(f: Flight, out: dict[str, Any]) -> None:
             corners.append(ned(f))  # where the vehicle was when the next item became current
         return bool(mission.is_mission_finished())
 
-    wait_for("mission finished", track, 90.0)
+    wait_for("mission finished", track)
     out["finished_position_ned_m"] = ned(f)
-    wait_for("landed and disarmed", lambda: (f.mode(), not f.tel.armed())[1], 30.0)
+    wait_for("landed and disarmed", lambda: (f.mode(), not f.tel.armed())[1])
     out["progress"] = progress
     out["corners_ned_m"] = corners
     out["final_position_ned_m"] = ned(f)
@@ -108,7 +108,7 @@ def fly_geofence(f: Flight, out: dict[str, Any]) -> None:
     f.take_off(3.0)
     f.off.set_velocity_ned(VelocityNedYaw(0.0, 0.0, 0.0, 90.0))
     f.off.start()
-    wait_for("offboard", lambda: f.mode() == "OFFBOARD", 5.0)
+    wait_for("offboard", lambda: f.mode() == "OFFBOARD")
     f.off.set_velocity_ned(VelocityNedYaw(0.0, 3.0, 0.0, 90.0))
     east_max = [0.0]
 
@@ -116,10 +116,10 @@ def fly_geofence(f: Flight, out: dict[str, Any]) -> None:
         east_max[0] = max(east_max[0], ned(f)[1])
         return f.mode() == "RETURN_TO_LAUNCH"
 
-    wait_for("the breach action", breached, 20.0)
+    wait_for("the breach action", breached)
     out["east_at_breach_m"] = ned(f)[1]
     # (offboard.stop() would switch to Hold: the plugin's stream goes on, RTL ignores it)
-    wait_for("landed and disarmed", lambda: (f.mode(), not f.tel.armed())[1], 90.0)
+    wait_for("landed and disarmed", lambda: (f.mode(), not f.tel.armed())[1])
     out["east_max_m"] = max(east_max[0], ned(f)[1])
     out["final_position_ned_m"] = ned(f)
 
