@@ -257,6 +257,11 @@ def _cmd_baseline(args: argparse.Namespace) -> int:
               f"{args.episodes} episodes; time to catch best/median/worst {times} s")
         print(f"outcomes {result['outcomes']}  crash categories {result['crash_categories']}")
     emit_json(result, print_it=args.json)
+    if args.out:
+        from agents.checkpoint import atomic_write_json
+
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_json(Path(args.out), jsonable(result))
     return 0
 
 
@@ -669,6 +674,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the pursuer's sensor profile (ideal, sih, gps, rtk; default: the "
                    "scenario's)")
     p.add_argument("--json", action="store_true", help="print one JSON object as last line")
+    p.add_argument("--out", default=None, metavar="FILE.json",
+                   help="also write the result to this JSON file (an input of `report`)")
     p.set_defaults(func=_cmd_baseline)
 
     p = sub.add_parser("bench", help="environment throughput benchmark")

@@ -27,8 +27,9 @@ V, VI-5, VII-3), mean and spread (population standard deviation), beside the the
 that preset (``THESIS``); transfer metrics (jump-start, time to threshold, asymptote:
 ``agents.tl_metrics``) for runs that name the run they transferred from.
 
-Greedy tests (``counterdrone evaluate ... --out FILE.json``: a run's checkpoint or a shipped
-``pretrained:NAME`` flown in any preset) are inputs too, as the files or folders holding them:
+Tests (``counterdrone evaluate ... --out FILE.json``: a run's checkpoint or a shipped
+``pretrained:NAME`` flown greedily in any preset; ``counterdrone baseline PILOT ... --out``: a
+scripted pilot) are inputs too, as the files or folders holding them:
 one row each (checkpoint, scenario, sensors) with the thesis' test figure of that preset, so a
 table of Chapter VII's three presets or Table IV-3 comes from the tests themselves.
 """
@@ -103,18 +104,19 @@ def _rows(path: Path) -> list[dict[str, str]]:
         return list(csv.DictReader(fh))
 
 
-EVALUATION_KEYS = ("checkpoint", "scenario", "episodes", "success_rate", "mean_return",
-                   "mean_steps")
-"""What makes a JSON file a greedy test (``counterdrone evaluate --out``)."""
+EVALUATION_KEYS = ("scenario", "episodes", "success_rate")
+"""What makes a JSON file a test (``counterdrone evaluate --out``, ``baseline --out``), with
+one of "checkpoint" (an agent) or "pilot" (a scripted pilot)."""
 
 
 def read_evaluation(path: Path) -> dict[str, Any] | None:
-    """The greedy test in ``path``, or None where it is not one."""
+    """The test in ``path``, or None where it is not one."""
     try:
         data = json.loads(path.read_text())
     except (OSError, ValueError):
         return None
-    if not isinstance(data, dict) or any(k not in data for k in EVALUATION_KEYS):
+    if (not isinstance(data, dict) or any(k not in data for k in EVALUATION_KEYS)
+            or ("checkpoint" not in data and "pilot" not in data)):
         return None
     return data
 
@@ -130,8 +132,9 @@ def find_inputs(paths: Sequence[Path]) -> tuple[list[Path], list[Path]]:
             continue
         if p.is_file():
             if read_evaluation(p) is None:
-                raise ReportError(f"{p}: not a greedy test (`counterdrone evaluate --out` "
-                                  f"writes one with {', '.join(EVALUATION_KEYS)})")
+                raise ReportError(f"{p}: not a greedy test (`counterdrone evaluate --out` and "
+                                  "`baseline --out` write one: checkpoint or pilot, "
+                                  f"{', '.join(EVALUATION_KEYS)})")
             tests.append(p)
             continue
         inner = sorted(q for q in p.iterdir() if (q / "metrics.csv").is_file()) \
@@ -156,10 +159,12 @@ def test_rows(files: Sequence[Path]) -> list[dict[str, Any]]:
         scenario = str(e["scenario"])
         th = THESIS.get(scenario.removesuffix("-detector"))
         rows.append({
-            "file": str(f), "checkpoint": str(e["checkpoint"]), "scenario": scenario,
+            "file": str(f), "scenario": scenario,
+            "checkpoint": str(e["checkpoint"] if "checkpoint" in e else f"baseline {e['pilot']}"),
             "sensors": e.get("sensors"), "episodes": int(e["episodes"]),
             "success_rate": float(e["success_rate"]),
-            "mean_return": float(e["mean_return"]), "mean_steps": float(e["mean_steps"]),
+            "mean_return": None if e.get("mean_return") is None else float(e["mean_return"]),
+            "mean_steps": None if e.get("mean_steps") is None else float(e["mean_steps"]),
             "time_to_catch_s": e.get("time_to_catch_s"),
             "crash_categories": e.get("crash_categories") or {},
             "outcomes": e.get("outcomes") or {},
@@ -467,6 +472,10 @@ def _thesis_cell(th: dict[str, Any] | None, key: str, pct: bool = False) -> str:
     return f"{100 * v:.0f} %" if pct else f"{v:.2f}"
 
 
+def _number(v: float | None) -> str:
+    return "-" if v is None else f"{v:.2f}"
+
+
 def markdown(tab: dict[str, Any]) -> str:
     lines = []
     if tab["rows"]:
@@ -487,7 +496,7 @@ def markdown(tab: dict[str, Any]) -> str:
             f"{_cell(r['test_mean_steps'])} ({_thesis_cell(th, 'test_mean_steps')}) |")
     if tab.get("tests"):
         lines += ([""] if lines else []) + [
-            "Greedy tests (`counterdrone evaluate --out`):", "",
+            "Tests (`counterdrone evaluate --out`, `counterdrone baseline --out`):", "",
             "| checkpoint | scenario | sensors | episodes | thesis table | success (thesis) | "
             "return (thesis) | steps | time to catch best / median / worst, s | crashes |",
             "|---|---|---|---|---|---|---|---|---|---|"]
@@ -503,8 +512,8 @@ def markdown(tab: dict[str, Any]) -> str:
                 f"{t['episodes']} | {th['table'] if th else '-'} | "
                 f"{100 * t['success_rate']:.0f} % "
                 f"({_thesis_cell(th, 'test_success_rate', True)}) | "
-                f"{t['mean_return']:.2f} ({_thesis_cell(th, 'test_mean_return')}) | "
-                f"{t['mean_steps']:.2f} | {times} | {crashes} |")
+                f"{_number(t['mean_return'])} ({_thesis_cell(th, 'test_mean_return')}) | "
+                f"{_number(t['mean_steps'])} | {times} | {crashes} |")
     if tab["transfer"]:
         lines += ["", "| run | transferred from | jump-start (curve) | time to threshold "
                       "shorter | last curve point: scratch / transfer |", "|---|---|---|---|---|"]

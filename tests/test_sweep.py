@@ -192,11 +192,17 @@ def test_report_tabulates_greedy_tests_written_by_evaluate(tmp_path: Path) -> No
     for preset in ("thesis/ch7-3d-stationary", "thesis/ch7-3d-obstacle"):
         assert main(["evaluate", "pretrained:ch7-drl3d", "--scenario", preset, "--episodes",
                      "2", "--out", str(tests / f"{preset.split('/')[1]}.json")]) == 0
+    assert main(["baseline", "direct", "--scenario", "thesis/ch7-3d-obstacle", "--episodes",
+                 "2", "--out", str(tests / "direct-obstacle.json")]) == 0
     (tests / "notes.json").write_text('{"not": "a test"}')  # ignored inside a folder
     index = write_report([tests], tmp_path / "out")
     rows = index["tables"]["tests"]
-    assert [r["scenario"] for r in rows] == ["thesis/ch7-3d-obstacle",
-                                            "thesis/ch7-3d-stationary"]
+    assert [r["scenario"] for r in rows] == ["thesis/ch7-3d-obstacle",  # file name order
+                                            "thesis/ch7-3d-stationary",
+                                            "thesis/ch7-3d-obstacle"]
+    direct = rows.pop()
+    assert direct["checkpoint"] == "baseline direct" and direct["mean_return"] is None
+    assert direct["success_rate"] == 0.0 and direct["crash_categories"] == {"drone": 2}
     for r in rows:
         written = json.loads(Path(r["file"]).read_text())
         assert r["episodes"] == 2 and r["success_rate"] == written["success_rate"]
@@ -204,7 +210,8 @@ def test_report_tabulates_greedy_tests_written_by_evaluate(tmp_path: Path) -> No
         assert r["checkpoint"].endswith("ch7-drl3d.pt")
     assert rows[0]["thesis"]["test_success_rate"] == 0.72  # Table VII-4
     md = (tmp_path / "out" / "tables.md").read_text()
-    line = next(x for x in md.splitlines() if "thesis/ch7-3d-obstacle" in x)
+    assert "| baseline direct | thesis/ch7-3d-obstacle |" in md
+    line = next(x for x in md.splitlines() if "ch7-drl3d.pt | thesis/ch7-3d-obstacle" in x)
     assert f"{100 * rows[0]['success_rate']:.0f} % (72 %)" in line
     assert f"{rows[0]['mean_return']:.2f}" in line
     with pytest.raises(ReportError, match="not a greedy test"):
