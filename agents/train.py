@@ -53,7 +53,7 @@ from agents.checkpoint import (
     resolve_checkpoint,
     save_checkpoint,
 )
-from agents.dqn import DQNAgent, DQNConfig, EpsilonSchedule, pretrain
+from agents.dqn import DQNAgent, DQNConfig, EpsilonSchedule, bf16_supported, pretrain
 from agents.networks import NetworkConfig, image_shape_chw, observation_shapes
 from agents.replay import ReplayConfig, Transitions, make_replay
 from agents.transfer import TransferConfig, load_filtered_replay, load_weights
@@ -658,6 +658,10 @@ def load_agent(
         )
     network = config_from_dict(NetworkConfig, payload["config"]["network"])
     dqn = config_from_dict(DQNConfig, payload["config"]["dqn"])
+    if dqn.precision == "bf16" and not bf16_supported():
+        # Trained on a CPU with bf16; this one has none: act in fp32 (the master weights are
+        # fp32 in every checkpoint), as 'auto' would here.
+        dqn = dataclasses.replace(dqn, precision="auto")
     agent = DQNAgent(observation_space, action_space, network, dqn)
     agent.load_state_dict(payload["agent"])
     return agent, payload
@@ -744,8 +748,10 @@ def build_evaluate_parser() -> argparse.ArgumentParser:
     return p
 
 
-def main_evaluate(argv: Sequence[str] | None, make_env: EnvFactory) -> int:
-    """``counterdrone evaluate``: greedy episodes of a checkpoint; exit status."""
+def main_evaluate(argv: Sequence[str] | None, make_env: EnvFactory,
+                  label: Callable[[Path], str] = str) -> int:
+    """``counterdrone evaluate``: greedy episodes of a checkpoint; exit status. ``label``
+    names the checkpoint in the summary (default: its path)."""
     parser = build_evaluate_parser()
     args = parser.parse_args(argv)
     if args.episodes < 1:
@@ -766,7 +772,7 @@ def main_evaluate(argv: Sequence[str] | None, make_env: EnvFactory) -> int:
     finally:
         env.close()
     flown = getattr(env.unwrapped, "scenario", None)
-    result = {"checkpoint": str(path), "scenario": scenario,
+    result = {"checkpoint": label(path), "scenario": scenario,
               "sensors": flown.sensors.name if flown is not None else None, **result}
     if not args.json:
         t = result["time_to_catch_s"]

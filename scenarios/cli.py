@@ -460,10 +460,10 @@ def _cmd_train(argv: list[str]) -> int:
 
 def _cmd_evaluate(argv: list[str]) -> int:
     from agents.train import main_evaluate
-    from scenarios.training import make_env, resolve_source
+    from scenarios.training import make_env, resolve_source, source_label
 
     argv = [resolve_source(a) if a.startswith("pretrained:") else a for a in argv]
-    return main_evaluate(argv, make_env)
+    return main_evaluate(argv, make_env, label=source_label)
 
 
 def build_detector_parser() -> argparse.ArgumentParser:

@@ -508,7 +508,7 @@ def markdown(tab: dict[str, Any]) -> str:
             crashes = ", ".join(f"{n} {c}" for c, n in sorted(
                 t["crash_categories"].items(), key=lambda kv: -kv[1])) or "-"
             lines.append(
-                f"| {Path(t['checkpoint']).name} | {t['scenario']} | {t['sensors'] or '-'} | "
+                f"| {t['checkpoint']} | {t['scenario']} | {t['sensors'] or '-'} | "
                 f"{t['episodes']} | {th['table'] if th else '-'} | "
                 f"{100 * t['success_rate']:.0f} % "
                 f"({_thesis_cell(th, 'test_success_rate', True)}) | "

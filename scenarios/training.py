@@ -52,6 +52,15 @@ def thesis_overrides(scenario: str) -> dict[str, Any]:
     return out
 
 
+def source_label(path: str | Path) -> str:
+    """How a checkpoint is named in what is written of it: ``pretrained:NAME`` for a shipped
+    one, else the path as given (no machine's install folder in a shared file)."""
+    p = Path(path)
+    if p.suffix == ".pt" and p.resolve().parent == PRETRAINED_DIR:
+        return PRETRAINED_PREFIX + p.stem
+    return str(path)
+
+
 def resolve_source(source: str) -> str:
     """``pretrained:NAME`` -> the shipped checkpoint file; anything else unchanged."""
     if source.startswith(PRETRAINED_PREFIX):

@@ -85,6 +85,26 @@ def test_shipped_navigation_policy_is_small_and_reaches_the_goal():
         assert out["success_rate"] >= 2 / 3 and out["outcomes"].get("goal", 0) >= 2
 
 
+def test_a_checkpoint_trained_in_bf16_acts_on_a_cpu_without_bf16(monkeypatch):
+    """pretrained:ch4-nav was trained with --dqn.precision bf16 on a CPU with AMX; on one
+    without bf16 (an AMD EPYC without AVX512, say) evaluating it must not fail: it acts in
+    fp32 on the fp32 weights every checkpoint holds."""
+    import agents.train as train
+    from agents.checkpoint import load_checkpoint
+    from scenarios.training import make_env
+
+    path = PRETRAINED_DIR / "ch4-nav.pt"
+    assert load_checkpoint(path)["config"]["dqn"]["precision"] == "bf16"
+    monkeypatch.setattr(train, "bf16_supported", lambda: False)
+    env = make_env("thesis/ch4-nav-2drones")
+    try:
+        agent, _ = train.load_agent(path, env.observation_space, env.action_space)
+        obs, _ = env.reset(seed=0)
+        assert agent.precision == "fp32" and agent.act(obs, 0.0) in range(5)
+    finally:
+        env.close()
+
+
 @pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason="not reached yet: 91 % and 90 % after 28,047 of the "
                    "thesis' 125,000 steps (docs/results.md, Chapter IV)")

@@ -207,11 +207,11 @@ def test_report_tabulates_greedy_tests_written_by_evaluate(tmp_path: Path) -> No
         written = json.loads(Path(r["file"]).read_text())
         assert r["episodes"] == 2 and r["success_rate"] == written["success_rate"]
         assert r["mean_return"] == written["mean_return"]
-        assert r["checkpoint"].endswith("ch7-drl3d.pt")
+        assert r["checkpoint"] == "pretrained:ch7-drl3d"  # no install folder in the file
     assert rows[0]["thesis"]["test_success_rate"] == 0.72  # Table VII-4
     md = (tmp_path / "out" / "tables.md").read_text()
     assert "| baseline direct | thesis/ch7-3d-obstacle |" in md
-    line = next(x for x in md.splitlines() if "ch7-drl3d.pt | thesis/ch7-3d-obstacle" in x)
+    line = next(x for x in md.splitlines() if "ch7-drl3d | thesis/ch7-3d-obstacle" in x)
     assert f"{100 * rows[0]['success_rate']:.0f} % (72 %)" in line
     assert f"{rows[0]['mean_return']:.2f}" in line
     with pytest.raises(ReportError, match="not a greedy test"):
