@@ -95,6 +95,18 @@ THESIS: dict[str, dict[str, Any]] = {
 VII-4); the ``-detector`` twins of Chapter VI share their model's row."""
 
 
+THESIS_DIRECT: dict[str, dict[str, Any]] = {
+    "thesis/ch7-3d-stationary": {"table": "VII-3", "row": "direct method, stationary",
+                                 "test_success_rate": 1.0},
+    "thesis/ch7-3d-moving": {"table": "VII-3", "row": "direct method, moving",
+                             "test_success_rate": 1.0},
+    "thesis/ch7-3d-obstacle": {"table": "VII-4", "row": "direct method, obstacle between",
+                               "test_success_rate": 0.0},
+}
+"""The thesis' direct method (Algorithm VII.1) per preset: the row a ``baseline direct`` test
+is set beside (other scripted pilots have none)."""
+
+
 class ReportError(ValueError):
     """Inputs a report cannot be made from (the message names the path)."""
 
@@ -157,7 +169,10 @@ def test_rows(files: Sequence[Path]) -> list[dict[str, Any]]:
         e = read_evaluation(f)
         assert e is not None
         scenario = str(e["scenario"])
-        th = THESIS.get(scenario.removesuffix("-detector"))
+        if "pilot" in e and "checkpoint" not in e:
+            th = THESIS_DIRECT.get(scenario) if e["pilot"] == "direct" else None
+        else:
+            th = THESIS.get(scenario.removesuffix("-detector"))
         rows.append({
             "file": str(f), "scenario": scenario,
             "checkpoint": str(e["checkpoint"] if "checkpoint" in e else f"baseline {e['pilot']}"),

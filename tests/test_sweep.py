@@ -203,6 +203,7 @@ def test_report_tabulates_greedy_tests_written_by_evaluate(tmp_path: Path) -> No
     direct = rows.pop()
     assert direct["checkpoint"] == "baseline direct" and direct["mean_return"] is None
     assert direct["success_rate"] == 0.0 and direct["crash_categories"] == {"drone": 2}
+    assert direct["thesis"]["test_success_rate"] == 0.0  # the direct method's own row
     for r in rows:
         written = json.loads(Path(r["file"]).read_text())
         assert r["episodes"] == 2 and r["success_rate"] == written["success_rate"]
