@@ -31,6 +31,7 @@ term enters as its exact gradient ``2 lambda theta`` of the fp32 weights.
 from __future__ import annotations
 
 import copy
+import functools
 import logging
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -163,15 +164,34 @@ class _Conv2ReLU(torch.autograd.Function):
         return gx, gw, gb
 
 
-FUSED_CONV = torch.backends.mkldnn.is_available()
-"""oneDNN's fused convolution + ReLU kernels are there (every x86 CPU build of torch)."""
+@functools.cache
+def fused_bf16_kernels() -> bool:
+    """Whether oneDNN's fused bf16 GEMM + ReLU and convolution + ReLU kernels run on this CPU:
+    tried once on tiny tensors. oneDNN builds them only where the CPU has bf16 conversions
+    (AVX512-BW or AVX-NE-CONVERT); an AMD EPYC with AVX2 alone has neither, and there
+    ``features16`` runs the unfused ``features_patches`` (the same result to the bit)."""
+    if not torch.backends.mkldnn.is_available():
+        return False
+    a = torch.ones(2, 16, dtype=BF16)
+    x = torch.ones(1, 2, 5, 5, dtype=BF16).contiguous(memory_format=torch.channels_last)
+    try:
+        torch.ops.mkldnn._linear_pointwise(a, torch.ones(3, 16, dtype=BF16),
+                                           torch.zeros(3, dtype=BF16), "relu", [None], "")
+        torch.ops.mkldnn._convolution_pointwise(
+            x, torch.ones(3, 2, 3, 3, dtype=BF16), None, [0, 0], [2, 2], [1, 1], 1, "relu",
+            [None], "")
+    except RuntimeError:
+        return False
+    return True
 
 
 def features16(net: JNN, image: torch.Tensor) -> torch.Tensor:
     """``net.features_patches`` (the same arithmetic to the bit) for a bf16 network, each
-    convolution and its ReLU one fused oneDNN kernel. On the dev CPU this removed the bias
-    broadcast and the two ReLU passes (a tenth of the bf16 step)."""
-    if not FUSED_CONV or net.conv2.kernel_size != (3, 3) or net.conv2.stride != (2, 2):
+    convolution and its ReLU one fused oneDNN kernel where this CPU has them
+    (``fused_bf16_kernels``). On the dev CPU this removed the bias broadcast and the two ReLU
+    passes (a tenth of the bf16 step)."""
+    if not fused_bf16_kernels() or net.conv2.kernel_size != (3, 3) \
+            or net.conv2.stride != (2, 2):
         return net.features_patches(image)
     patches, (b, h1, w1) = net.conv1_patches(image, net.conv1.weight.dtype)
     y = _Conv1ReLU.apply(patches, net.conv1_matrix(), net.conv1.bias)

@@ -16,6 +16,7 @@ import torch
 
 import agents.dqn as dqn_module
 from agents.dqn import DQNAgent, DQNConfig, bf16_supported, resolve_precision
+from agents.mixed_precision import fused_bf16_kernels
 from agents.networks import JNN, NetworkConfig, count_parameters
 from agents.replay import Batch, ReplayConfig, make_replay
 from agents.testing import torch_threads
@@ -341,6 +342,9 @@ def test_fused_update_leaves_frozen_layers_and_eager_matches_compiled() -> None:
     torch.testing.assert_close(mp.target_weights, eager.target_weights, rtol=1e-6, atol=1e-9)
 
 
+@pytest.mark.skipif(not fused_bf16_kernels(),
+                    reason="oneDNN has no fused bf16 kernels on this CPU (no AVX512-BW / "
+                    "AVX-NE-CONVERT): features16 is features_patches itself")
 def test_fused_features_equal_the_patch_features_to_the_bit() -> None:
     from agents.mixed_precision import features16
 
