@@ -785,10 +785,10 @@ def main_evaluate(argv: Sequence[str] | None, make_env: EnvFactory,
         print(f"outcomes {result['outcomes']}, crash categories {result['crash_categories']}")
     if args.json:
         print(json.dumps(result, default=_json_default))
-    if args.out:
-        from agents.checkpoint import atomic_write_text
+    if args.out:  # written as `baseline --out` writes its result
+        from agents.checkpoint import atomic_write_json
+        from sim_bridge.files import jsonable
 
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        atomic_write_text(Path(args.out), json.dumps(result, default=_json_default, indent=1)
-                          + "\n")
+        atomic_write_json(Path(args.out), jsonable(result))
     return 0
