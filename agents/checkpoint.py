@@ -22,7 +22,7 @@ import torch
 from sim_bridge.files import atomic_open, atomic_write_bytes, atomic_write_text
 
 __all__ = ["atomic_write_bytes", "atomic_write_text", "atomic_write_json", "save_checkpoint",
-           "load_checkpoint", "resolve_checkpoint", "replay_name"]
+           "load_checkpoint", "resolve_checkpoint", "replay_name", "eval_checkpoint_name"]
 
 CHECKPOINT_DIR = "checkpoints"
 LAST = "last.pt"
@@ -33,6 +33,11 @@ REPLAY_GLOB = "replay-*.npz"
 def replay_name(step: int) -> str:
     """File name of the replay memory saved with the last checkpoint at ``step``."""
     return f"replay-{step:09d}.npz"
+
+
+def eval_checkpoint_name(step: int) -> str:
+    """File name of the checkpoint kept at the evaluation of ``step`` (keep_eval_checkpoints)."""
+    return f"eval-{step:09d}.pt"
 
 
 def atomic_write_json(path: Path, obj: Any) -> None:

@@ -48,6 +48,7 @@ from agents.checkpoint import (
     REPLAY_GLOB,
     atomic_write_json,
     atomic_write_text,
+    eval_checkpoint_name,
     load_checkpoint,
     replay_name,
     resolve_checkpoint,
@@ -92,6 +93,9 @@ class TrainConfig:
     """Reset seed of the first evaluation episode (then +1 per episode)."""
     checkpoint_interval: int = 5000
     """Environment steps between last-checkpoint + replay saves (at the next episode end)."""
+    keep_eval_checkpoints: bool = False
+    """Also keep the checkpoint of every periodic evaluation (``checkpoints/eval-STEP.pt``), so a
+    checkpoint can be chosen afterwards on episodes of other presets or seeds."""
     save_replay: bool = True
     """Save the replay memory with the last checkpoint (needed for exact resume and transfer)."""
     success_outcomes: tuple[str, ...] = SUCCESS_OUTCOMES
@@ -508,6 +512,8 @@ def train(
             board.scalars(step, {"eval/success_rate": result["success_rate"],
                                  "eval/mean_return": result["mean_return"],
                                  "eval/mean_steps": result["mean_steps"]})
+        if config.keep_eval_checkpoints:
+            save_checkpoint(ckpt_dir / eval_checkpoint_name(step), checkpoint_payload(False))
         score = (float(result["success_rate"]), float(result["mean_return"]))
         if score > best_score:
             best_score, best_eval = score, result
@@ -620,9 +626,10 @@ def train(
                     ep=episode, succ100=f"{sum(recent) / len(recent):.2f}", eps=f"{epsilon:.3f}",
                     refresh=False,
                 )
-            while step >= next_eval:
+            if step >= next_eval:  # once, though a long episode may span several intervals
                 run_eval()
-                next_eval += config.eval_interval if config.eval_interval > 0 else sys.maxsize
+                while next_eval <= step:
+                    next_eval += config.eval_interval if config.eval_interval > 0 else sys.maxsize
             if step >= next_ckpt and step < config.total_steps:
                 while next_ckpt <= step:
                     next_ckpt += config.checkpoint_interval

@@ -409,6 +409,10 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+DEMO_BLOCK = 100_000
+"""Reset seeds and episode ids per ``train --demos`` (each its own block)."""
+
+
 def _cmd_train(argv: list[str]) -> int:
     from agents.train import TrainConfig, main_train, with_overrides
     from scenarios.training import (
@@ -421,14 +425,22 @@ def _cmd_train(argv: list[str]) -> int:
     # --from pretrained:NAME: the shipped policy's weights (a shipped export has no replay).
     argv = [resolve_source(a) if a.startswith("pretrained:") else a for a in argv]
 
-    demos = 0
-    if "--demos" in argv:  # DQfD from the discrete pursuit expert: --demos EPISODES
+    # DQfD from the discrete pursuit expert: --demos EPISODES[@SCENARIO], repeatable (the
+    # training scenario when no @SCENARIO is given).
+    demos: list[tuple[int, str | None]] = []
+    while "--demos" in argv:
         i = argv.index("--demos")
+        spec = argv[i + 1] if i + 1 < len(argv) else ""
+        count, _, where = spec.partition("@")
         try:
-            demos = int(argv[i + 1])
-        except (IndexError, ValueError):
-            print("train: --demos needs a number of expert episodes", file=sys.stderr)
+            n = int(count)
+        except ValueError:
+            n = 0
+        if not 0 < n < DEMO_BLOCK:
+            print(f"train: --demos needs a number of expert episodes (1 to {DEMO_BLOCK - 1}) "
+                  f"[@SCENARIO], not {spec!r}", file=sys.stderr)
             return 2
+        demos.append((n, where or None))
         del argv[i:i + 2]
     tlogs = []
     while "--demo-tlog" in argv:  # DQfD from recorded sessions (a person at a GCS, agents)
@@ -443,8 +455,26 @@ def _cmd_train(argv: list[str]) -> int:
     if scenario is not None:
         base = with_overrides(base, thesis_overrides(scenario))
     parts = []
-    if demos and scenario is not None:
-        parts.append(expert_demonstrations(scenario, demos))
+    if len(demos) >= 10:
+        print("train: at most 9 --demos", file=sys.stderr)
+        return 2
+    if any(where is not None for _, where in demos) and scenario is not None:
+        # Demonstrations of another preset must be observations of the training env's shape.
+        wanted = _observation_shapes(make_env, scenario)
+        for n, where in demos:
+            if where is not None and _observation_shapes(make_env, where) != wanted:
+                print(f"train: --demos {n}@{where}: its observations "
+                      f"{_observation_shapes(make_env, where)} differ from {scenario}'s "
+                      f"{wanted}", file=sys.stderr)
+                return 2
+    for k, (n, where) in enumerate(demos):
+        source = where or scenario
+        if source is None:
+            print("train: --demos needs a training scenario or @SCENARIO", file=sys.stderr)
+            return 2
+        # Each --demos its own block of reset seeds and episode ids: no two share an episode.
+        parts.append(expert_demonstrations(source, n, seed=5_000_000 + DEMO_BLOCK * k,
+                                           first_episode_id=-1_000_000 + DEMO_BLOCK * k))
     if tlogs:
         from scenarios.tlog_demos import tlog_demonstrations
 
@@ -456,6 +486,14 @@ def _cmd_train(argv: list[str]) -> int:
 
         demonstrations = Transitions.concat(parts)
     return main_train(argv, make_env, base, demonstrations)
+
+
+def _observation_shapes(make_env: Any, scenario: str) -> dict[str, tuple[int, ...]]:
+    env = make_env(scenario)
+    try:
+        return {k: tuple(v.shape) for k, v in env.observation_space.spaces.items()}
+    finally:
+        env.close()
 
 
 def _cmd_evaluate(argv: list[str]) -> int:
@@ -701,7 +739,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_bench)
 
     sub.add_parser("train", help="train a DQN-family agent: train SCENARIO --out runs/NAME "
-                   "[--steps N] [--from RUN] [--demos N] [--demo-tlog PATH ...] (see train "
+                   "[--steps N] [--from RUN] [--demos N[@SCENARIO] ...] [--demo-tlog PATH ...] (see train "
                    "--help)", add_help=False)
     sub.add_parser("detector", help="drone detector: detector (dataset|train|evaluate) ...")
     sub.add_parser("evaluate", help="greedy evaluation: evaluate (RUN|CHECKPOINT|pretrained:"

@@ -89,15 +89,18 @@ def load_policy(source: str, scenario: str = "thesis/ch6-model1") -> Any:
     return policy
 
 
-def expert_demonstrations(scenario: str, episodes: int, seed: int = 5_000_000) -> Any:
+def expert_demonstrations(scenario: str, episodes: int, seed: int = 5_000_000,
+                          first_episode_id: int = -1_000_000) -> Any:
     """Transitions of the discrete pursuit expert in the scenario's env (DQfD), keeping only
-    its successful episodes."""
+    its successful episodes; episode ``i`` resets with ``seed + i`` and has the id
+    ``first_episode_id + i``."""
     from agents.pilots import DiscretePursuitExpert
     from agents.transfer import ReplayFilter, filter_transitions, record_episodes
 
     env = make_env(scenario)
     try:
-        table, records = record_episodes(env, DiscretePursuitExpert(env), episodes, seed)
+        table, records = record_episodes(env, DiscretePursuitExpert(env), episodes, seed,
+                                         first_episode_id)
     finally:
         env.close()
     return filter_transitions(table, records, ReplayFilter())

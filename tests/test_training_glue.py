@@ -93,3 +93,46 @@ def test_train_with_expert_demonstrations_cli(tmp_path):
 
     cfg = json.loads((out / "config.json").read_text())
     assert cfg["dqn"]["dqfd"] is True  # demonstrations switch DQfD on
+
+
+def test_train_demos_from_two_scenarios_and_kept_evaluation_checkpoints(tmp_path, capsys):
+    """``--demos N@SCENARIO`` adds the expert's episodes of another preset (their own reset
+    seeds and episode ids); ``--keep_eval_checkpoints`` keeps one checkpoint per evaluation."""
+    import json
+
+    from agents.checkpoint import load_checkpoint
+    from scenarios.cli import main
+    from scenarios.training import expert_demonstrations
+
+    out = tmp_path / "run"
+    assert main(["train", "thesis/ch6-model1", "--out", str(out), "--steps", "24",
+                 "--demos", "2", "--demos", "1@thesis/ch7-3d-stationary", "--pretrain_steps", "2",
+                 "--eval_interval", "12", "--eval_episodes", "1", "--keep_eval_checkpoints",
+                 "--no-progress", "--no-save_replay", "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    own = expert_demonstrations("thesis/ch6-model1", 2)
+    other = expert_demonstrations("thesis/ch7-3d-stationary", 1, seed=5_100_000,
+                                  first_episode_id=-900_000)
+    assert len(own.action) > 0 and len(other.action) > 0
+    assert summary["demonstrations"] == len(own.action) + len(other.action)
+    assert set(other.episode_id.tolist()) == {-900_000}
+    kept = sorted(p.name for p in (out / "checkpoints").glob("eval-*.pt"))
+    evals = (out / "evaluations.csv").read_text().splitlines()[1:]
+    steps = [int(row.split(",")[0]) for row in evals]
+    assert len(set(steps)) == len(steps) >= 1  # one evaluation per step, however long an episode
+    assert kept == [f"eval-{s:09d}.pt" for s in steps]
+    assert load_checkpoint(out / "checkpoints" / kept[0])["loop"]["step"] == steps[0]
+
+
+def test_train_rejects_bad_demos(tmp_path, capsys):
+    from scenarios.cli import main
+
+    for bad in (["--demos"], ["--demos", "0"], ["--demos", "x@thesis/ch6-model1"]):
+        assert main(["train", "thesis/ch6-model2", "--out", str(tmp_path / "r"), *bad]) == 2
+        assert "--demos needs" in capsys.readouterr().err
+    # The detector presets see 84 x 84, Model-1 256 x 144: named before anything is flown.
+    assert main(["train", "thesis/ch6-model1", "--out", str(tmp_path / "r"),
+                 "--demos", "1@thesis/ch6-model2"]) == 2
+    err = capsys.readouterr().err
+    assert "1@thesis/ch6-model2" in err and "(1, 84, 84)" in err and "(1, 144, 256)" in err
+    assert not (tmp_path / "r").exists()
