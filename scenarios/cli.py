@@ -431,7 +431,7 @@ def _cmd_train(argv: list[str]) -> int:
     while "--demos" in argv:
         i = argv.index("--demos")
         spec = argv[i + 1] if i + 1 < len(argv) else ""
-        count, _, where = spec.partition("@")
+        count, _, preset = spec.partition("@")
         try:
             n = int(count)
         except ValueError:
@@ -440,7 +440,7 @@ def _cmd_train(argv: list[str]) -> int:
             print(f"train: --demos needs a number of expert episodes (1 to {DEMO_BLOCK - 1}) "
                   f"[@SCENARIO], not {spec!r}", file=sys.stderr)
             return 2
-        demos.append((n, where or None))
+        demos.append((n, preset or None))
         del argv[i:i + 2]
     tlogs = []
     while "--demo-tlog" in argv:  # DQfD from recorded sessions (a person at a GCS, agents)
@@ -458,17 +458,17 @@ def _cmd_train(argv: list[str]) -> int:
     if len(demos) >= 10:
         print("train: at most 9 --demos", file=sys.stderr)
         return 2
-    if any(where is not None for _, where in demos) and scenario is not None:
+    if any(other is not None for _, other in demos) and scenario is not None:
         # Demonstrations of another preset must be observations of the training env's shape.
         wanted = _observation_shapes(make_env, scenario)
-        for n, where in demos:
-            if where is not None and _observation_shapes(make_env, where) != wanted:
-                print(f"train: --demos {n}@{where}: its observations "
-                      f"{_observation_shapes(make_env, where)} differ from {scenario}'s "
+        for n, other in demos:
+            if other is not None and _observation_shapes(make_env, other) != wanted:
+                print(f"train: --demos {n}@{other}: its observations "
+                      f"{_observation_shapes(make_env, other)} differ from {scenario}'s "
                       f"{wanted}", file=sys.stderr)
                 return 2
-    for k, (n, where) in enumerate(demos):
-        source = where or scenario
+    for k, (n, other) in enumerate(demos):
+        source = other or scenario
         if source is None:
             print("train: --demos needs a training scenario or @SCENARIO", file=sys.stderr)
             return 2
@@ -739,8 +739,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_bench)
 
     sub.add_parser("train", help="train a DQN-family agent: train SCENARIO --out runs/NAME "
-                   "[--steps N] [--from RUN] [--demos N[@SCENARIO] ...] [--demo-tlog PATH ...] (see train "
-                   "--help)", add_help=False)
+                   "[--steps N] [--from RUN] [--demos N[@SCENARIO] ...] "
+                   "[--demo-tlog PATH ...] (see train --help)", add_help=False)
     sub.add_parser("detector", help="drone detector: detector (dataset|train|evaluate) ...")
     sub.add_parser("evaluate", help="greedy evaluation: evaluate (RUN|CHECKPOINT|pretrained:"
                    "NAME) --episodes N [--scenario S] --json", add_help=False)

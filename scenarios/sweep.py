@@ -6,6 +6,8 @@ A sweep file (TOML)::
     out = "runs/sweeps/ch6-quick"      # where the runs go (default: runs/sweeps/NAME)
     scenarios = ["thesis/ch6-model1"]  # presets or .toml paths
     seeds = [0, 1]
+    steps = 5000                       # optional: every run this long, its preset's annealing
+                                       # and beta scaled to the thesis' ratio (see scaled_steps)
     cpus_per_run = 1                   # Ray CPUs per run; also the run's torch threads
     max_retries = 2                    # a run whose worker dies is started again (resumed)
 
@@ -21,12 +23,12 @@ A sweep file (TOML)::
     scenarios = []                     # default: the run's own scenario
 
 Each run trains exactly as ``counterdrone train SCENARIO --out DIR`` with the preset's
-``[train]`` table, then the sweep's ``[set]``, then the variant's ``set`` (later wins), and its
-folder is that of ``counterdrone train`` plus ``sweep-run.json`` (status, evaluation). Running a
-sweep again skips finished runs (same settings) and resumes unfinished ones from their last
-checkpoint (``agents.train.train`` resumes a folder it finds one in); a run whose settings
-changed is refused, naming it. Everything is checked before Ray starts: unknown keys, unknown
-scenarios, options TrainConfig does not have, an empty grid.
+``[train]`` table, then ``steps`` (scaled), then the sweep's ``[set]``, then the variant's
+``set`` (later wins), and its folder is that of ``counterdrone train`` plus ``sweep-run.json``
+(status, evaluation). Running a sweep again skips finished runs (same settings) and resumes
+unfinished ones from their last checkpoint (``agents.train.train`` resumes a folder it finds
+one in); a run whose settings changed is refused, naming it. Everything is checked before Ray
+starts: unknown keys, unknown scenarios, options TrainConfig does not have, an empty grid.
 
 Ray: ``ray.init()`` on this machine (``num_cpus`` from ``--num-cpus``, default all), or the
 cluster at ``--address`` / ``RAY_ADDRESS`` (started with ``ray start --head``); runs are Ray Core
@@ -45,8 +47,8 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-SWEEP_KEYS = {"name", "out", "scenarios", "seeds", "cpus_per_run", "max_retries", "set",
-              "variant", "evaluation"}
+SWEEP_KEYS = {"name", "out", "scenarios", "seeds", "steps", "cpus_per_run", "max_retries",
+              "set", "variant", "evaluation"}
 VARIANT_KEYS = {"name", "set"}
 EVALUATION_KEYS = {"episodes", "scenarios"}
 RUN_FILE = "sweep-run.json"
@@ -125,6 +127,20 @@ def _check_overrides(overrides: Mapping[str, Any], where: str) -> dict[str, Any]
     return out
 
 
+def scaled_steps(scenario: str, steps: int) -> dict[str, Any]:
+    """TrainConfig overrides that shorten (or lengthen) a preset's thesis run to ``steps``: the
+    replay's beta over the whole run, the exploration annealing in the thesis' ratio of
+    annealing to training steps (Model-7's annealing, longer than its run, stays longer)."""
+    from scenarios.presets import resolve
+
+    train = resolve(scenario).extra.get("train", {})
+    out: dict[str, Any] = {"total_steps": steps, "replay.beta_steps": steps}
+    if "steps" in train and "annealing_steps" in train:
+        out["epsilon.anneal_steps"] = max(1, round(
+            int(train["annealing_steps"]) * steps / int(train["steps"])))
+    return out
+
+
 def parse_value(text: str) -> Any:
     """A ``--set KEY=VALUE`` value: a TOML literal (3, 1e-3, true, "fp32", [1, 2]) or, when it
     is none, the text itself."""
@@ -168,6 +184,10 @@ def build_sweep(data: Mapping[str, Any], src: str, base_dir: Path | None = None)
     for key, v, lo in (("cpus_per_run", cpus, 1), ("max_retries", retries, 0)):
         if not isinstance(v, int) or isinstance(v, bool) or v < lo:
             raise SweepError(f"{src}: key {key!r}: an integer >= {lo} is needed, got {v!r}")
+    steps = data.get("steps")
+    if steps is not None and (not isinstance(steps, int) or isinstance(steps, bool)
+                              or steps < 1):
+        raise SweepError(f"{src}: key 'steps': an integer >= 1 is needed, got {steps!r}")
     common = _check_overrides(data.get("set", {}), f"{src}: [set]")
     variants = data.get("variant", [{"name": ""}])
     if not isinstance(variants, list) or not variants:
@@ -204,12 +224,13 @@ def build_sweep(data: Mapping[str, Any], src: str, base_dir: Path | None = None)
     out = out if out.is_absolute() else root / out
     runs = []
     for sc in scenarios:
+        scaled = {} if steps is None else scaled_steps(str(sc), steps)
         for seed in seeds:
             for vname, vset in parsed_variants:
                 rname = _run_name(str(sc), seed, vname)
                 runs.append(RunSpec(
                     name=rname, scenario=str(sc), seed=seed, variant=vname,
-                    overrides={**common, **vset, "seed": seed, "torch_threads": cpus,
+                    overrides={**scaled, **common, **vset, "seed": seed, "torch_threads": cpus,
                                "progress": False},
                     out_dir=str(out / rname), eval_episodes=episodes,
                     eval_scenarios=eval_scenarios, threads=cpus))

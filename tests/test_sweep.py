@@ -31,7 +31,14 @@ from scenarios.report import (
     moving_mean,
     write_report,
 )
-from scenarios.sweep import SweepError, build_sweep, execute_run, load_sweep, run_sweep
+from scenarios.sweep import (
+    SweepError,
+    build_sweep,
+    execute_run,
+    load_sweep,
+    run_config,
+    run_sweep,
+)
 
 PRESET = Path(__file__).resolve().parents[1] / "scenarios/presets/thesis/ch5-baseline.toml"
 SETTINGS = {"total_steps": 60, "eval_interval": 30, "eval_episodes": 1,
@@ -70,6 +77,8 @@ def _rows(path: Path) -> list[dict[str, str]]:
     ({"variant": [{"name": "a", "set": {"dqn.lr": "x"}}]}, "key 'dqn.lr': expected a number"),
     ({"evaluation": {"episodes": 2, "scenario": "x"}}, "key 'evaluation.scenario' unknown"),
     ({"cpus_per_run": 0}, "key 'cpus_per_run'"),
+    ({"steps": 0}, "key 'steps': an integer >= 1"),
+    ({"steps": "5k"}, "key 'steps': an integer >= 1"),
 ])
 def test_bad_sweeps_are_errors_naming_the_key(short_scenario: str, tmp_path: Path,
                                               patch: dict, needle: str) -> None:
@@ -79,10 +88,28 @@ def test_bad_sweeps_are_errors_naming_the_key(short_scenario: str, tmp_path: Pat
     assert not (tmp_path / "sw").exists()  # nothing started
 
 
+def test_sweep_steps_shortens_each_run_in_its_thesis_ratio(tmp_path: Path) -> None:
+    """``steps = N``: every run N steps long, beta over the run, each preset's annealing scaled
+    by N / its thesis steps (Model-3 15,000 of 24,795; Model-7 100,000 of 42,060 stays longer
+    than the run); ``[set]`` still wins."""
+    table = {"name": "t", "out": str(tmp_path / "sw"), "steps": 5000,
+             "scenarios": ["thesis/ch6-model3", "thesis/ch6-model7"], "seeds": [0]}
+    m3, m7 = build_sweep(table, "s.toml").runs
+    assert m3.overrides["total_steps"] == m7.overrides["total_steps"] == 5000
+    assert m3.overrides["replay.beta_steps"] == 5000
+    assert m3.overrides["epsilon.anneal_steps"] == round(15000 * 5000 / 24795) == 3025
+    assert m7.overrides["epsilon.anneal_steps"] == round(100000 * 5000 / 42060) == 11888
+    run = run_config(m3)
+    assert (run.total_steps, run.epsilon.anneal_steps, run.replay.beta_steps) == (5000, 3025, 5000)
+    table["set"] = {"epsilon.anneal_steps": 100}
+    assert build_sweep(table, "s.toml").runs[0].overrides["epsilon.anneal_steps"] == 100
+
+
 def test_shipped_sweep_files_parse() -> None:
     files = sorted((Path(__file__).resolve().parents[1] / "scenarios/sweeps").glob("*.toml"))
     assert {f.stem for f in files} >= {"ch4-nav", "ch4-nav-quick", "ch5", "ch5-quick",
-                                       "ch6-models", "ch6-models-quick", "ch7", "ch7-quick"}
+                                       "ch6-models", "ch6-models-5k", "ch6-models-quick", "ch7",
+                                       "ch7-quick"}
     for f in files:
         sweep = load_sweep(f)
         assert sweep.runs and all(r.eval_episodes > 0 for r in sweep.runs)
