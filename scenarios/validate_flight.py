@@ -549,7 +549,7 @@ def _circle_center(sp: np.ndarray) -> tuple[float, float]:
     return north, east
 
 
-ACCEPTANCE: dict[str, tuple[str, float]] = {
+RESPONSE_ACCEPTANCE: dict[str, tuple[str, float]] = {
     "hover_alt_err_max_m": ("<=", 0.2),
     "hover_drift_max_m": ("<=", 0.3),
     "vel_step_rise_s": ("<=", 1.5),
@@ -560,16 +560,24 @@ ACCEPTANCE: dict[str, tuple[str, float]] = {
     "yaw_step_overshoot_deg": ("<=", 5.0),
     "circle_hausdorff_m": ("<=", 1.0),
     "square_hausdorff_m": ("<=", 0.65),
+}
+"""The flight-core acceptance bounds on the flight itself (simulated time: the tests assert
+these)."""
+SPEED_ACCEPTANCE: dict[str, tuple[str, float]] = {
     "realtime_factor": (">=", 100.0),
     "realtime_ratio_to_fdm_only": (">=", 0.4),
 }
-"""The flight-core acceptance bounds (issue: flight core)."""
+"""The flight core's throughput bounds (wall clock: reported by `validate-flight`, never a
+test's pass or fail, since they depend on the machine's load)."""
+ACCEPTANCE = {**RESPONSE_ACCEPTANCE, **SPEED_ACCEPTANCE}
+"""The flight-core acceptance bounds (issue: flight core), the table `validate-flight` prints."""
 
 
-def check(out: dict[str, object]) -> dict[str, bool]:
-    """Which acceptance bounds the figures meet."""
+def check(out: dict[str, object],
+          bounds: dict[str, tuple[str, float]] | None = None) -> dict[str, bool]:
+    """Which acceptance bounds (default: all of ACCEPTANCE) the figures meet."""
     res = {}
-    for key, (op, bound) in ACCEPTANCE.items():
+    for key, (op, bound) in (ACCEPTANCE if bounds is None else bounds).items():
         value = float(out[key])  # type: ignore[arg-type]
         res[key] = value <= bound if op == "<=" else value >= bound
     return res

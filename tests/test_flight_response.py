@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from scenarios.validate_flight import (
-    ACCEPTANCE,
+    RESPONSE_ACCEPTANCE,
     circle_path,
     hausdorff,
     polyline_path,
@@ -18,7 +18,7 @@ from scenarios.validate_flight import (
     validate_flight,
 )
 
-RESPONSE_KEYS = [k for k in ACCEPTANCE if "realtime" not in k]
+RESPONSE_KEYS = list(RESPONSE_ACCEPTANCE)
 
 
 @pytest.fixture(scope="module")
@@ -28,7 +28,7 @@ def figures():
 
 @pytest.mark.parametrize("key", RESPONSE_KEYS)
 def test_response_bound(figures, key):
-    op, bound = ACCEPTANCE[key]
+    op, bound = RESPONSE_ACCEPTANCE[key]
     value = figures[key]
     assert math.isfinite(value)
     assert (value <= bound) if op == "<=" else (value >= bound), (key, value, bound)
