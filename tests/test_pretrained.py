@@ -133,9 +133,8 @@ def test_shipped_drl3d_policy_catches_and_its_evaluation_is_recorded():
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="not reached yet: 98 / 68 / 54 % against the thesis' "
-                   "93 / 56 / 72 %: behind the obstacle short (docs/results.md, Chapter VII)")
 def test_shipped_drl3d_policy_reaches_the_thesis_rows():
+    """Tables VII-3 / VII-4: 100 greedy episodes per preset (measured 100 / 84 / 100 %)."""
     need = {"stationary": 0.93, "moving": 0.56, "obstacle": 0.72}
     got = {p: _evaluate("pretrained:ch7-drl3d", 100, f"thesis/ch7-3d-{p}",
                      ONE_THREAD)["success_rate"]
