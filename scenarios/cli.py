@@ -580,6 +580,8 @@ def _cmd_detector(argv: list[str]) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from scenarios.compare import DEFAULT_DRL_3D  # light: the thesis' rows and the defaults
+
     parser = argparse.ArgumentParser(
         prog="counterdrone",
         description="Counter-drone research simulator: JSBSim F450 + PX4-style autopilot.")
@@ -675,8 +677,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=int, default=100, help="episodes per method and preset")
     p.add_argument("--methods", default="drl-2d,drl-3d,direct,pronav,human",
                    help="comma-separated: drl-2d, drl-3d, direct, pronav, human")
-    p.add_argument("--drl-3d", default="pretrained:ch6-model1", metavar="SOURCE",
-                   help="DRL-3D checkpoint or run (default the shipped Model-1)")
+    p.add_argument("--drl-3d", default=DEFAULT_DRL_3D, metavar="SOURCE",
+                   help=f"DRL-3D checkpoint or run (default {DEFAULT_DRL_3D})")
     p.add_argument("--drl-2d", default=None, metavar="RUN",
                    help="DRL-2D checkpoint or run (none shipped: the row is skipped without)")
     p.add_argument("--pilots", type=Path, default=Path("out/pilot"), metavar="DIR",

@@ -5,7 +5,7 @@ Methods and where they fly (presets ``thesis/ch7-...``):
 
 - ``drl-2d``: ``2d-stationary``, ``2d-moving``; a greedy checkpoint (``--drl-2d RUN``);
 - ``drl-3d``: ``3d-stationary``, ``3d-moving``, ``3d-obstacle``; a greedy checkpoint (default
-  the shipped Model-1);
+  the shipped Chapter VII DRL-3D policy, ``DEFAULT_DRL_3D``);
 - ``direct``, ``pronav``: the 3D presets; the scripted pilots through MAVLink;
 - ``human:NAME``: the pilot station's episodes of the 3D presets (``out/pilot/NAME/``).
 
@@ -45,6 +45,8 @@ PRESETS_3D = {"stationary": "thesis/ch7-3d-stationary", "moving": "thesis/ch7-3d
 PRESETS_2D = {"stationary": "thesis/ch7-2d-stationary", "moving": "thesis/ch7-2d-moving"}
 TABLE_OF = {"stationary": "VII-3", "moving": "VII-3", "obstacle": "VII-4"}
 METHODS = ("drl-2d", "drl-3d", "direct", "pronav", "human")
+DEFAULT_DRL_3D = "pretrained:ch7-drl3d"
+"""The DRL-3D row's policy unless one is given: the shipped Chapter VII DRL-3D agent."""
 HUMAN_BEST = 10
 
 
@@ -127,7 +129,7 @@ def human_cells(pilots_dir: Path) -> dict[str, dict[str, dict[str, Any]]]:
 
 
 def compare(episodes: int = 100, methods: tuple[str, ...] = METHODS,
-            drl_3d: str = "pretrained:ch6-model1", drl_2d: str | None = None,
+            drl_3d: str = DEFAULT_DRL_3D, drl_2d: str | None = None,
             pilots_dir: Path = Path("out/pilot"), seed: int = 0,
             progress: Callable[[str], None] | None = None) -> dict[str, Any]:
     """The two tables: our methods' cells and the thesis' rows."""

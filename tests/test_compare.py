@@ -65,3 +65,20 @@ def test_compare_json_direct_method_and_humans(tmp_path: Path, capsys: pytest.Ca
 def test_compare_rejects_unknown_methods(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["compare", "--methods", "direct,telepathy", "--json"]) == 2
     assert "telepathy" in capsys.readouterr().err
+
+
+def test_drl3d_row_flies_the_shipped_chapter7_policy_by_default(tmp_path: Path, capsys) -> None:
+    """Without --drl-3d the DRL-3D row is pretrained:ch7-drl3d (it was Model-1, which never
+    met an obstacle drone); behind the obstacle it catches where the direct method crashes
+    (measured over seeds 0-99: 97 % against 0 %)."""
+    from scenarios.compare import DEFAULT_DRL_3D
+    from scenarios.training import resolve_source
+
+    assert DEFAULT_DRL_3D == "pretrained:ch7-drl3d"
+    assert Path(resolve_source(DEFAULT_DRL_3D)).is_file()
+    assert main(["compare", "--episodes", "2", "--methods", "drl-3d,direct", "--out",
+                 str(tmp_path), "--json"]) == 0
+    tables = json.loads(capsys.readouterr().out.strip().splitlines()[-1])["tables"]
+    assert tables["VII-4"]["drl-3d"]["obstacle"]["success_rate"] == 1.0
+    assert tables["VII-4"]["direct"]["obstacle"]["success_rate"] == 0.0
+    assert tables["VII-3"]["drl-3d"]["stationary"]["success_rate"] == 1.0
