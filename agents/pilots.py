@@ -176,3 +176,81 @@ def detour_waypoint(pos: Vec3 | Any, target: Vec3 | Any, others: list[Any],
     if best is None:
         return (float(target[0]), float(target[1]), float(target[2]))
     return best[1]
+
+
+class NavigationGuardExpert:
+    """A navigation demonstrator for DQfD (Chapter IV): a base policy's action (e.g. the
+    shipped navigation agent's greedy one) unless it closes within ``clearance_m`` of a random
+    drone in the next ``horizon_s``; then, of the actions that keep ``wall_clearance_m`` from
+    houses, trees, poles and cars over ``wall_horizon_s``, the one that keeps the most distance
+    from the drones (the base action when none does).
+
+    Each of the five actions is judged as if repeated every second (the velocity ramps by
+    ``nav_dv_m_s`` a second to the limit, as the env commands it; action 4 holds it), the
+    random drones as if they kept their present velocity; sampled every 0.25 s, drone distances
+    in the horizontal plane. The drones' positions and velocities come from the simulation and
+    the obstacles from the world (what a demonstrator may know); the learner's state from its
+    telemetry."""
+
+    DT = 0.25
+
+    def __init__(self, env: object, base: Any, horizon_s: float = 4.0,
+                 clearance_m: float = 2.5, wall_horizon_s: float = 2.0,
+                 wall_clearance_m: float = 0.7) -> None:
+        self.env = getattr(env, "unwrapped", env)
+        if self.env.config.kind != "navigation":  # type: ignore[attr-defined]
+            raise ValueError("NavigationGuardExpert flies the navigation env only")
+        self.base = base
+        self.horizon = horizon_s
+        self.clearance = clearance_m
+        self.wall_horizon = wall_horizon_s
+        self.wall_clearance = wall_clearance_m
+
+    def path(self, action: int) -> list[tuple[float, float]]:
+        """The learner's horizontal positions every DT over the horizon, ``action`` repeated."""
+        env = self.env
+        cfg = env.config  # type: ignore[attr-defined]
+        axis, sign = {0: (0, 1.0), 1: (0, -1.0), 2: (1, 1.0), 3: (1, -1.0)}.get(action,
+                                                                            (0, 0.0))
+        cmd = list(env._cmd_vel)  # type: ignore[attr-defined]
+        lim, dv = cfg.nav_max_speed_m_s, cfg.nav_dv_m_s
+        px, py = float(env.state.pos[0]), float(env.state.pos[1])  # type: ignore[attr-defined]
+        out = []
+        per_period = int(round(cfg.agent_period_s / self.DT))
+        for k in range(int(round(self.horizon / self.DT))):
+            if k % per_period == 0:  # a new agent period: the action again
+                cmd[axis] = min(max(cmd[axis] + sign * dv, -lim), lim)
+            px += cmd[0] * self.DT
+            py += cmd[1] * self.DT
+            out.append((px, py))
+        return out
+
+    def drone_distance(self, path: list[tuple[float, float]]) -> float:
+        ss = self.env.ss  # type: ignore[attr-defined]
+        drones = [v.airframe.read_position_velocity() for v in ss.sim.vehicles
+                  if v is not ss.learner]
+        best = math.inf
+        for k, (px, py) in enumerate(path, start=1):
+            t = k * self.DT
+            for d in drones:
+                best = min(best, math.hypot(d[0] + d[3] * t - px, d[1] + d[4] * t - py))
+        return best
+
+    def wall_distance(self, path: list[tuple[float, float]]) -> float:
+        import numpy as np
+
+        n = int(round(self.wall_horizon / self.DT))
+        down = float(self.env.state.pos[2])  # type: ignore[attr-defined]
+        pts = np.array([(x, y, down) for x, y in path[:n]])
+        dist, _ = self.env.world.nearest_obstacle(pts)  # type: ignore[attr-defined]
+        return float(dist.min()) if len(dist) else math.inf
+
+    def __call__(self, obs: Mapping[str, Any]) -> int:
+        action = int(self.base(obs))
+        paths = {a: self.path(a) for a in range(5)}
+        if self.drone_distance(paths[action]) >= self.clearance:
+            return action
+        safe = [a for a in range(5) if self.wall_distance(paths[a]) >= self.wall_clearance]
+        if not safe:
+            return action
+        return max(safe, key=lambda a: (self.drone_distance(paths[a]), a == action))

@@ -473,8 +473,13 @@ def _cmd_train(argv: list[str]) -> int:
             print("train: --demos needs a training scenario or @SCENARIO", file=sys.stderr)
             return 2
         # Each --demos its own block of reset seeds and episode ids: no two share an episode.
-        parts.append(expert_demonstrations(source, n, seed=5_000_000 + DEMO_BLOCK * k,
-                                           first_episode_id=-1_000_000 + DEMO_BLOCK * k))
+        try:
+            parts.append(expert_demonstrations(source, n, seed=5_000_000 + DEMO_BLOCK * k,
+                                               first_episode_id=-1_000_000 + DEMO_BLOCK * k,
+                                               base=_option(argv, "--from")))
+        except ValueError as exc:
+            print(f"train: --demos: {exc}", file=sys.stderr)
+            return 2
     if tlogs:
         from scenarios.tlog_demos import tlog_demonstrations
 
@@ -486,6 +491,16 @@ def _cmd_train(argv: list[str]) -> int:
 
         demonstrations = Transitions.concat(parts)
     return main_train(argv, make_env, base, demonstrations)
+
+
+def _option(argv: list[str], name: str) -> str | None:
+    """The value of ``name VALUE`` or ``name=VALUE`` in argv, else None."""
+    for i, a in enumerate(argv):
+        if a == name and i + 1 < len(argv):
+            return argv[i + 1]
+        if a.startswith(name + "="):
+            return a[len(name) + 1:]
+    return None
 
 
 def _observation_shapes(make_env: Any, scenario: str) -> dict[str, tuple[int, ...]]:

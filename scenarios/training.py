@@ -90,17 +90,31 @@ def load_policy(source: str, scenario: str = "thesis/ch6-model1") -> Any:
 
 
 def expert_demonstrations(scenario: str, episodes: int, seed: int = 5_000_000,
-                          first_episode_id: int = -1_000_000) -> Any:
-    """Transitions of the discrete pursuit expert in the scenario's env (DQfD), keeping only
-    its successful episodes; episode ``i`` resets with ``seed + i`` and has the id
-    ``first_episode_id + i``."""
-    from agents.pilots import DiscretePursuitExpert
+                          first_episode_id: int = -1_000_000, base: str | None = None) -> Any:
+    """Transitions of the scripted expert in the scenario's env (DQfD), keeping only its
+    successful episodes; episode ``i`` resets with ``seed + i`` and has the id
+    ``first_episode_id + i``. Counter3D / Counter2D: the discrete pursuit expert. Navigation:
+    the policy ``base`` (a checkpoint: ``train --from``) with the random-drone guard
+    (``agents.pilots.NavigationGuardExpert``)."""
+    from agents.pilots import DiscretePursuitExpert, NavigationGuardExpert
     from agents.transfer import ReplayFilter, filter_transitions, record_episodes
 
     env = make_env(scenario)
     try:
-        table, records = record_episodes(env, DiscretePursuitExpert(env), episodes, seed,
-                                         first_episode_id)
+        expert: Any
+        if env.unwrapped.config.kind == "navigation":  # type: ignore[attr-defined]
+            if base is None:
+                raise ValueError(f"{scenario}: navigation demonstrations fly a base policy "
+                                 "with the guard: give one (train --from RUN)")
+            from agents.train import load_agent
+
+            agent, _ = load_agent(resolve_source(base), env.observation_space,
+                                  env.action_space)
+            expert = NavigationGuardExpert(env, lambda obs: int(agent.act(obs, 0.0)),
+                                           horizon_s=2.0, clearance_m=1.2)
+        else:
+            expert = DiscretePursuitExpert(env)
+        table, records = record_episodes(env, expert, episodes, seed, first_episode_id)
     finally:
         env.close()
     return filter_transitions(table, records, ReplayFilter())

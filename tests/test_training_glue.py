@@ -136,3 +136,42 @@ def test_train_rejects_bad_demos(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "1@thesis/ch6-model2" in err and "(1, 84, 84)" in err and "(1, 144, 256)" in err
     assert not (tmp_path / "r").exists()
+
+
+def test_navigation_guard_keeps_the_shipped_policy_off_a_random_drone():
+    """Chapter IV DQfD demonstrator: pretrained:ch4-nav flies into a random drone on this
+    seed (measured: 3 of 30 seeds from 2,000,000 end so, 0 of 30 with the guard; 59 of 60 more
+    of each preset reach the goal with it)."""
+    from agents.pilots import NavigationGuardExpert
+    from scenarios.training import load_policy
+
+    env = make_env("thesis/ch4-nav-2drones")
+    base = load_policy("pretrained:ch4-nav", "thesis/ch4-nav-2drones")
+    try:
+        outcomes = {}
+        for name, pilot in (("base", base),
+                            ("guard", NavigationGuardExpert(env, base, 2.0, 1.2))):
+            obs, info = env.reset(seed=2_000_007)
+            done = False
+            while not done:
+                obs, _, terminated, truncated, info = env.step(pilot(obs))
+                done = terminated or truncated
+            outcomes[name] = (info["outcome"], info.get("crash_category"))
+    finally:
+        env.close()
+    assert outcomes == {"base": ("crash", "drone"), "guard": ("goal", None)}
+    with pytest.raises(ValueError, match="navigation env only"):
+        c3d = make_env("thesis/ch6-model1")
+        try:
+            NavigationGuardExpert(c3d, base)
+        finally:
+            c3d.close()
+
+
+def test_navigation_demonstrations_need_a_base_policy(tmp_path, capsys):
+    from scenarios.cli import main
+
+    assert main(["train", "thesis/ch4-nav-2drones", "--out", str(tmp_path / "r"),
+                 "--demos", "1"]) == 2
+    assert "navigation demonstrations fly a base policy" in capsys.readouterr().err
+    assert not (tmp_path / "r").exists()
