@@ -85,16 +85,18 @@ def test_shipped_navigation_policy_is_small_and_reaches_the_goal():
         assert out["success_rate"] >= 2 / 3 and out["outcomes"].get("goal", 0) >= 2
 
 
-def test_a_checkpoint_trained_in_bf16_acts_on_a_cpu_without_bf16(monkeypatch):
-    """pretrained:ch4-nav was trained with --dqn.precision bf16 on a CPU with AMX; on one
-    without bf16 (an AMD EPYC without AVX512, say) evaluating it must not fail: it acts in
-    fp32 on the fp32 weights every checkpoint holds."""
+def test_a_checkpoint_trained_in_bf16_acts_on_a_cpu_without_bf16(monkeypatch, tmp_path):
+    """A policy trained with --dqn.precision bf16 on a CPU with AMX (as the first
+    pretrained:ch4-nav was) evaluated on one without bf16 (an AMD EPYC without AVX512, say)
+    must not fail: it acts in fp32 on the fp32 weights every checkpoint holds."""
     import agents.train as train
-    from agents.checkpoint import load_checkpoint
+    from agents.checkpoint import load_checkpoint, save_checkpoint
     from scenarios.training import make_env
 
-    path = PRETRAINED_DIR / "ch4-nav.pt"
-    assert load_checkpoint(path)["config"]["dqn"]["precision"] == "bf16"
+    payload = load_checkpoint(PRETRAINED_DIR / "ch4-nav.pt")
+    payload["config"]["dqn"]["precision"] = "bf16"
+    path = tmp_path / "bf16.pt"
+    save_checkpoint(path, payload)
     monkeypatch.setattr(train, "bf16_supported", lambda: False)
     env = make_env("thesis/ch4-nav-2drones")
     try:
@@ -106,10 +108,9 @@ def test_a_checkpoint_trained_in_bf16_acts_on_a_cpu_without_bf16(monkeypatch):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="not reached yet: 91 % and 90 % after 28,047 of the "
-                   "thesis' 125,000 steps (docs/results.md, Chapter IV)")
 @pytest.mark.parametrize("scenario", ["thesis/ch4-nav-1drones", "thesis/ch4-nav-2drones"])
 def test_shipped_navigation_policy_passes_100_episodes(scenario):
+    """Table IV-3 at the issue's bound (measured 97 % with one random drone and with two)."""
     assert _evaluate("pretrained:ch4-nav", 100, scenario)["success_rate"] >= 0.95
 
 
