@@ -22,6 +22,7 @@ import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
+from autopilot_emulator.transports import UDP_RCVBUF_BYTES
 from sim_bridge.bridge import replay
 from sim_bridge.frames import GeoOrigin
 from tests.data.record_fixtures import bad_frames
@@ -275,6 +276,9 @@ class UdpClient:
     def __init__(self, port: int, key: bytes | None = None) -> None:
         self.conn = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=255,
                                                source_component=190, dialect="common")
+        # As large a buffer as the bridge's own: a test process starved on a loaded machine
+        # must not lose the bridge's answers to a full socket while it is not reading.
+        self.conn.port.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, UDP_RCVBUF_BYTES)
         if key is not None:
             self.conn.setup_signing(key, sign_outgoing=True)
 
@@ -297,6 +301,18 @@ class UdpClient:
     def drain(self) -> None:
         while self.conn.recv_match(blocking=False) is not None:
             pass
+
+    def ping(self, seq: int, timeout_s: float) -> Any:
+        """A PING request and its echo: the bridge has read everything sent before it. Asked
+        again every 5 s while no echo comes (an answer is a datagram a loaded kernel may drop
+        as well); None after ``timeout_s``."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            self.conn.mav.ping_send(seq, seq, 0, 0)
+            echo = self.wait("PING", min(5.0, max(0.0, deadline - time.monotonic())), seq=seq)
+            if echo is not None:
+                return echo
+        return None
 
 
 def test_signing_rejects_unsigned_frames_over_udp(tmp_path: Path) -> None:
@@ -379,8 +395,7 @@ def test_burst_and_bad_input_over_udp_keep_it_flying(tmp_path: Path) -> None:
                 sent += 1
                 if sent % BURST_WINDOW == 0:  # the bridge has read the window: the next one
                     seq = sent // BURST_WINDOW
-                    c.conn.mav.ping_send(seq, seq, 0, 0)
-                    assert c.wait("PING", HANG_S, seq=seq) is not None, "no PING echo"
+                    assert c.ping(seq, HANG_S) is not None, "no PING echo"
             time.sleep(0.0005)
         c.drain()
         latencies = []
