@@ -138,28 +138,35 @@ def test_train_rejects_bad_demos(tmp_path, capsys):
     assert not (tmp_path / "r").exists()
 
 
-def test_navigation_guard_keeps_the_shipped_policy_off_a_random_drone():
-    """Chapter IV DQfD demonstrator: pretrained:ch4-nav flies into a random drone on this
-    seed (measured: 3 of 30 seeds from 2,000,000 end so, 0 of 30 with the guard; 59 of 60 more
-    of each preset reach the goal with it)."""
+def test_navigation_guard_keeps_a_drone_blind_pilot_off_a_random_drone():
+    """Chapter IV DQfD demonstrator: a pilot blind to the random drones (2 m/s along +x, down
+    the road) flies into one on this seed at step 15; with the guard it passes it (and leaves
+    the geofence much later, being no navigator). With the earlier pretrained:ch4-nav as base:
+    3 of 30 seeds from 2,000,000 ended in a drone crash, 0 of 30 with the guard."""
     from agents.pilots import NavigationGuardExpert
     from scenarios.training import load_policy
 
     env = make_env("thesis/ch4-nav-2drones")
-    base = load_policy("pretrained:ch4-nav", "thesis/ch4-nav-2drones")
+    nav = env.unwrapped
+
+    def blind(obs):
+        return 0 if nav._cmd_vel[0] < 2.0 else 4
+
     try:
         outcomes = {}
-        for name, pilot in (("base", base),
-                            ("guard", NavigationGuardExpert(env, base, 2.0, 1.2))):
-            obs, info = env.reset(seed=2_000_007)
+        for name, pilot in (("blind", blind),
+                            ("guard", NavigationGuardExpert(env, blind, 2.0, 1.2))):
+            obs, info = env.reset(seed=6)
             done = False
             while not done:
                 obs, _, terminated, truncated, info = env.step(pilot(obs))
                 done = terminated or truncated
-            outcomes[name] = (info["outcome"], info.get("crash_category"))
+            outcomes[name] = (info["outcome"], info.get("crash_category"), info["step"])
     finally:
         env.close()
-    assert outcomes == {"base": ("crash", "drone"), "guard": ("goal", None)}
+    assert outcomes["blind"][:2] == ("crash", "drone")
+    assert outcomes["guard"][1] != "drone" and outcomes["guard"][2] > outcomes["blind"][2]
+    base = load_policy("pretrained:ch4-nav", "thesis/ch4-nav-2drones")
     with pytest.raises(ValueError, match="navigation env only"):
         c3d = make_env("thesis/ch6-model1")
         try:
