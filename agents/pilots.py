@@ -194,9 +194,10 @@ class NavigationGuardExpert:
 
     DT = 0.25
 
-    def __init__(self, env: object, base: Any, horizon_s: float = 4.0,
-                 clearance_m: float = 2.5, wall_horizon_s: float = 2.0,
+    def __init__(self, env: object, base: Any, horizon_s: float = 2.0,
+                 clearance_m: float = 1.2, wall_horizon_s: float = 2.0,
                  wall_clearance_m: float = 0.7) -> None:
+        """Defaults as measured on the Chapter IV presets (4 s / 2.5 m steered into houses)."""
         self.env = getattr(env, "unwrapped", env)
         if self.env.config.kind != "navigation":  # type: ignore[attr-defined]
             raise ValueError("NavigationGuardExpert flies the navigation env only")
@@ -208,27 +209,30 @@ class NavigationGuardExpert:
 
     def path(self, action: int) -> list[tuple[float, float]]:
         """The learner's horizontal positions every DT over the horizon, ``action`` repeated."""
+        from sim_bridge.envs.thesis import nav_velocity_step
+
         env = self.env
         cfg = env.config  # type: ignore[attr-defined]
-        axis, sign = {0: (0, 1.0), 1: (0, -1.0), 2: (1, 1.0), 3: (1, -1.0)}.get(action,
-                                                                            (0, 0.0))
         cmd = list(env._cmd_vel)  # type: ignore[attr-defined]
-        lim, dv = cfg.nav_max_speed_m_s, cfg.nav_dv_m_s
         px, py = float(env.state.pos[0]), float(env.state.pos[1])  # type: ignore[attr-defined]
         out = []
         per_period = int(round(cfg.agent_period_s / self.DT))
         for k in range(int(round(self.horizon / self.DT))):
             if k % per_period == 0:  # a new agent period: the action again
-                cmd[axis] = min(max(cmd[axis] + sign * dv, -lim), lim)
+                nav_velocity_step(cfg, cmd, action)
             px += cmd[0] * self.DT
             py += cmd[1] * self.DT
             out.append((px, py))
         return out
 
-    def drone_distance(self, path: list[tuple[float, float]]) -> float:
+    def drones(self) -> list[tuple[float, ...]]:
+        """Every other drone's NED position and velocity now."""
         ss = self.env.ss  # type: ignore[attr-defined]
-        drones = [v.airframe.read_position_velocity() for v in ss.sim.vehicles
-                  if v is not ss.learner]
+        return [v.airframe.read_position_velocity() for v in ss.sim.vehicles
+                if v is not ss.learner]
+
+    def drone_distance(self, path: list[tuple[float, float]],
+                       drones: list[tuple[float, ...]]) -> float:
         best = math.inf
         for k, (px, py) in enumerate(path, start=1):
             t = k * self.DT
@@ -247,10 +251,12 @@ class NavigationGuardExpert:
 
     def __call__(self, obs: Mapping[str, Any]) -> int:
         action = int(self.base(obs))
-        paths = {a: self.path(a) for a in range(5)}
-        if self.drone_distance(paths[action]) >= self.clearance:
+        drones = self.drones()
+        base_path = self.path(action)
+        if self.drone_distance(base_path, drones) >= self.clearance:
             return action
+        paths = {a: base_path if a == action else self.path(a) for a in range(5)}
         safe = [a for a in range(5) if self.wall_distance(paths[a]) >= self.wall_clearance]
         if not safe:
             return action
-        return max(safe, key=lambda a: (self.drone_distance(paths[a]), a == action))
+        return max(safe, key=lambda a: (self.drone_distance(paths[a], drones), a == action))

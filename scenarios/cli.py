@@ -462,10 +462,10 @@ def _cmd_train(argv: list[str]) -> int:
         # Demonstrations of another preset must be observations of the training env's shape.
         wanted = _observation_shapes(make_env, scenario)
         for n, other in demos:
-            if other is not None and _observation_shapes(make_env, other) != wanted:
-                print(f"train: --demos {n}@{other}: its observations "
-                      f"{_observation_shapes(make_env, other)} differ from {scenario}'s "
-                      f"{wanted}", file=sys.stderr)
+            got = None if other is None else _observation_shapes(make_env, other)
+            if got is not None and got != wanted:
+                print(f"train: --demos {n}@{other}: its observations {got} differ from "
+                      f"{scenario}'s {wanted}", file=sys.stderr)
                 return 2
     for k, (n, other) in enumerate(demos):
         source = other or scenario

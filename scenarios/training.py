@@ -110,8 +110,7 @@ def expert_demonstrations(scenario: str, episodes: int, seed: int = 5_000_000,
 
             agent, _ = load_agent(resolve_source(base), env.observation_space,
                                   env.action_space)
-            expert = NavigationGuardExpert(env, lambda obs: int(agent.act(obs, 0.0)),
-                                           horizon_s=2.0, clearance_m=1.2)
+            expert = NavigationGuardExpert(env, lambda obs: int(agent.act(obs, 0.0)))
         else:
             expert = DiscretePursuitExpert(env)
         table, records = record_episodes(env, expert, episodes, seed, first_episode_id)

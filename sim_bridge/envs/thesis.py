@@ -379,6 +379,14 @@ class Counter2DEnv(_ThesisEnv):
                                   self.config.detection_reward)
 
 
+def nav_velocity_step(cfg: EnvConfig, cmd: list[float], action: int) -> None:
+    """Navigation action ``action`` on the commanded velocity ``cmd`` [vx, vy] (in place):
+    +-``nav_dv_m_s`` on one axis, each limited to +-``nav_max_speed_m_s``; 4 keeps it."""
+    axis, sign = {0: (0, 1.0), 1: (0, -1.0), 2: (1, 1.0), 3: (1, -1.0)}.get(action, (0, 0.0))
+    lim = cfg.nav_max_speed_m_s
+    cmd[axis] = min(max(cmd[axis] + sign * cfg.nav_dv_m_s, -lim), lim)
+
+
 class NavigationEnv(_ThesisEnv):
     """Navigation and obstacle avoidance to a goal (thesis Chapter IV).
 
@@ -440,10 +448,7 @@ class NavigationEnv(_ThesisEnv):
 
     def _setpoint(self, action: int) -> PositionTarget:
         cfg = self.config
-        dv = cfg.nav_dv_m_s
-        lim = cfg.nav_max_speed_m_s
-        axis, sign = {0: (0, 1.0), 1: (0, -1.0), 2: (1, 1.0), 3: (1, -1.0)}.get(action, (0, 0.0))
-        self._cmd_vel[axis] = min(max(self._cmd_vel[axis] + sign * dv, -lim), lim)
+        nav_velocity_step(cfg, self._cmd_vel, action)
         return _hold_alt_velocity(self._cmd_vel[0], self._cmd_vel[1],
                                   -self.scenario.learner.start[2], self._yaw0)
 
@@ -464,4 +469,5 @@ class NavigationEnv(_ThesisEnv):
         return info
 
 
-__all__ = ["Counter2DEnv", "Counter3DEnv", "NavigationEnv", "counter3d_setpoint"]
+__all__ = ["Counter2DEnv", "Counter3DEnv", "NavigationEnv", "counter3d_setpoint",
+           "nav_velocity_step"]
