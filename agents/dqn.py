@@ -32,7 +32,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from agents.mixed_precision import Bf16Learner, features16
+from agents.mixed_precision import BF16, Bf16Learner, dense_rows16
 from agents.networks import JNN, NetworkConfig, build_jnn, count_parameters
 from agents.replay import Batch, ReplayBuffer
 
@@ -336,14 +336,15 @@ class DQNAgent:
         cur_image, cur_scal = obs_to_tensors({"image": batch.image, "scalars": batch.scalars}, True)
         b, n = cur_image.shape[0], image.shape[0]
         online, target = mp.q16, mp.target16_net
-        x_cur = JNN.dense_input(features16(online, cur_image), cur_scal)
+        x_cur = dense_rows16(online, cur_scal, online.conv1_patches(cur_image, BF16))
         with torch.no_grad():
-            x_t = JNN.dense_input(features16(target, image), scal)
+            patches = target.conv1_patches(image, BF16)  # the next states': both nets read them
+            x_t = dense_rows16(target, scal, patches)
             if n < MIN_BF16_GEMM_ROWS:
                 x_t = torch.cat((x_t, x_t.new_zeros(MIN_BF16_GEMM_ROWS - n, x_t.shape[1])))
             q_target = target.q_from_dense1(target.dense1(x_t))[:n]
             if self.config.double:
-                rest = JNN.dense_input(features16(online, image), scal)
+                rest = dense_rows16(online, scal, patches)
             elif b < MIN_BF16_GEMM_ROWS:
                 rest = x_cur.new_zeros(MIN_BF16_GEMM_ROWS - b, x_cur.shape[1])
             else:

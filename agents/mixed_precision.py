@@ -142,26 +142,37 @@ class _Conv1ReLU(torch.autograd.Function):
         return None, gy.t().mm(patches), gy.sum(0)
 
 
-class _Conv2ReLU(torch.autograd.Function):
-    """ReLU(conv2(x)) (3x3, stride 2, 'valid') in one oneDNN call, returned contiguous NCHW."""
+class _Conv2ReLURows(torch.autograd.Function):
+    """dense1's input rows from conv2's input: [ReLU(conv2(x)) flattened in (C, H, W) order |
+    scalars], conv2 (3x3, stride 2, 'valid') and its ReLU one oneDNN call, whose NHWC output is
+    copied once into the rows (no contiguous NCHW tensor and concatenation after it). The
+    scalars carry no gradient."""
 
     @staticmethod
-    def forward(ctx: Any, x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor
-                ) -> torch.Tensor:
+    def forward(ctx: Any, x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor,
+                scalars: torch.Tensor) -> torch.Tensor:
         out = torch.ops.mkldnn._convolution_pointwise(
             x, weight, bias, [0, 0], [2, 2], [1, 1], 1, "relu", [None], "")
+        b, c, h, w = out.shape
+        n = c * h * w
+        rows = out.new_empty(b, n + scalars.shape[1])
+        rows[:, :n].view(b, c, h, w).copy_(out)
+        rows[:, n:].copy_(scalars)
         ctx.save_for_backward(x, weight, out)
-        return out.contiguous()
+        return rows
 
     @staticmethod
     def backward(ctx: Any, *grads: torch.Tensor) -> tuple[torch.Tensor | None, ...]:
         x, weight, out = ctx.saved_tensors
-        g = torch.ops.aten.threshold_backward(
-            grads[0].contiguous(memory_format=torch.channels_last), out, 0)
+        b, c, h, w = out.shape
+        # the NCHW view of the rows' gradient made NHWC first: threshold_backward straight
+        # from the strided view ran 9x slower on the dev CPU
+        g = grads[0][:, : c * h * w].view(b, c, h, w).contiguous(memory_format=torch.channels_last)
+        g = torch.ops.aten.threshold_backward(g, out, 0)
         gx, gw, gb = torch.ops.aten.convolution_backward(
             g, x, weight, [weight.shape[0]], [2, 2], [0, 0], [1, 1], False, [0, 0], 1,
-            list(ctx.needs_input_grad))
-        return gx, gw, gb
+            list(ctx.needs_input_grad[:3]))
+        return gx, gw, gb, None
 
 
 @functools.cache
@@ -185,18 +196,22 @@ def fused_bf16_kernels() -> bool:
     return True
 
 
-def features16(net: JNN, image: torch.Tensor) -> torch.Tensor:
-    """``net.features_patches`` (the same arithmetic to the bit) for a bf16 network, each
-    convolution and its ReLU one fused oneDNN kernel where this CPU has them
-    (``fused_bf16_kernels``). On the dev CPU this removed the bias broadcast and the two ReLU
-    passes (a tenth of the bf16 step)."""
+def dense_rows16(net: JNN, scalars: torch.Tensor,
+                 patches: tuple[torch.Tensor, tuple[int, int, int]]) -> torch.Tensor:
+    """dense1's input rows ``JNN.dense_input(net.features_patches(image), scalars)`` (the same
+    arithmetic to the bit) for a bf16 network, from the image's conv1 patches
+    (``conv1_patches(image, bf16)``: cut once, shared by networks reading the same images).
+    Where this CPU has them (``fused_bf16_kernels``) each convolution and its ReLU is one
+    oneDNN kernel and conv2's output goes straight into the rows: on the dev CPU this removed
+    the bias broadcast and the two ReLU passes (a tenth of the bf16 step), then a copy and a
+    concatenation per image set."""
+    rows, (b, h1, w1) = patches
     if not fused_bf16_kernels() or net.conv2.kernel_size != (3, 3) \
             or net.conv2.stride != (2, 2):
-        return net.features_patches(image)
-    patches, (b, h1, w1) = net.conv1_patches(image, net.conv1.weight.dtype)
-    y = _Conv1ReLU.apply(patches, net.conv1_matrix(), net.conv1.bias)
-    return net.conv2_features(
-        y, b, h1, w1, lambda x: _Conv2ReLU.apply(x, net.conv2.weight, net.conv2.bias))
+        return JNN.dense_input(net.features_from_patches(rows, (b, h1, w1)), scalars)
+    y = _Conv1ReLU.apply(rows, net.conv1_matrix(), net.conv1.bias)
+    return _Conv2ReLURows.apply(net.conv2_input(y, b, h1, w1), net.conv2.weight, net.conv2.bias,
+                                scalars.to(y.dtype))
 
 
 @dataclass(frozen=True)

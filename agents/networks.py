@@ -133,10 +133,13 @@ class JNN(nn.Module):
         dtype = self.conv1.weight.dtype  # bf16 on the bf16 learner's shadow network
         if torch.is_autocast_enabled("cpu"):
             dtype = torch.get_autocast_dtype("cpu")
-        patches, (b, h1, w1) = self.conv1_patches(image, dtype)
+        return self.features_from_patches(*self.conv1_patches(image, dtype))
+
+    def features_from_patches(self, patches: torch.Tensor, dims: tuple[int, int, int]
+                              ) -> torch.Tensor:
+        """``features_patches`` from the image's ``conv1_patches`` (patches, (B, h1, w1))."""
         y = torch.relu_(F.linear(patches, self.conv1_matrix(), self.conv1.bias))
-        return self.conv2_features(y, b, h1, w1,
-                                   lambda x: torch.relu_(self.conv2(x).contiguous()))
+        return self.conv2_features(y, *dims, lambda x: torch.relu_(self.conv2(x).contiguous()))
 
     def conv1_patches(self, image: torch.Tensor, dtype: torch.dtype
                       ) -> tuple[torch.Tensor, tuple[int, int, int]]:
@@ -173,13 +176,17 @@ class JNN(nn.Module):
     def conv2_features(self, conv1_rows: torch.Tensor, b: int, h1: int, w1: int,
                        conv2: Callable[[torch.Tensor], torch.Tensor]) -> torch.Tensor:
         """The flattened features from conv1's activated GEMM rows (B * h1 * w1, filters):
-        read as an NCHW view of the NHWC rows (the thesis_keras permute where configured),
-        through ``conv2`` (conv2 and its ReLU, returning a contiguous NCHW tensor), flattened
-        in (C, H, W) order."""
+        ``conv2_input`` through ``conv2`` (conv2 and its ReLU, returning a contiguous NCHW
+        tensor), flattened in (C, H, W) order."""
+        return conv2(self.conv2_input(conv1_rows, b, h1, w1)).flatten(1)
+
+    def conv2_input(self, conv1_rows: torch.Tensor, b: int, h1: int, w1: int) -> torch.Tensor:
+        """conv2's input from conv1's activated GEMM rows (B * h1 * w1, filters): an NCHW view
+        of the NHWC rows (the thesis_keras permute where configured), no copy."""
         y = conv1_rows.reshape(b, h1, w1, -1).permute(0, 3, 1, 2)  # NCHW view of NHWC
         if self.config.conv_layout == "thesis_keras":
             y = y.permute(0, 3, 1, 2)
-        return conv2(y).flatten(1)
+        return y
 
     def q_from_features(self, features: torch.Tensor, scalars: torch.Tensor) -> torch.Tensor:
         """Q-values (B, n_actions) from ``features`` rows and their scalars: the dense layers

@@ -345,19 +345,26 @@ def test_fused_update_leaves_frozen_layers_and_eager_matches_compiled() -> None:
 @pytest.mark.skipif(not fused_bf16_kernels(),
                     reason="oneDNN has no fused bf16 kernels on this CPU (no AVX512-BW / "
                     "AVX-NE-CONVERT): features16 is features_patches itself")
-def test_fused_features_equal_the_patch_features_to_the_bit() -> None:
-    from agents.mixed_precision import features16
+def test_fused_dense_rows_equal_the_patch_features_to_the_bit() -> None:
+    """dense1's input rows from the fused kernels (conv2's output copied straight into the
+    rows, the patches cut once) equal ``dense_input(features_patches)``, values and the conv
+    layers' gradients, on both conv layouts."""
+    from agents.mixed_precision import BF16, dense_rows16
 
     torch.manual_seed(0)
-    net = JNN((1, 144, 256), 3, 4).to(torch.bfloat16)
-    image = torch.randint(0, 256, (5, 1, 144, 256), dtype=torch.uint8)
-    a, b = net.features_patches(image), features16(net, image)
-    assert torch.equal(a, b)
-    weights = [net.conv1.weight, net.conv1.bias, net.conv2.weight, net.conv2.bias]
-    ga = torch.autograd.grad(a.float().square().sum(), weights)
-    gb = torch.autograd.grad(b.float().square().sum(), weights)
-    for x, y in zip(ga, gb, strict=True):
-        assert torch.equal(x, y)
+    for shape, layout in (((1, 144, 256), "channels_first"), ((30, 100), "thesis_keras")):
+        net = JNN(shape, 3, 4, NetworkConfig(conv_layout=layout)).to(BF16)  # type: ignore[arg-type]
+        image = torch.randint(0, 256, (5, *shape), dtype=torch.uint8)
+        scalars = torch.randn(5, 3)
+        a = JNN.dense_input(net.features_patches(image), scalars)
+        b = dense_rows16(net, scalars, net.conv1_patches(image, BF16))
+        assert b.shape == (5, net.n_features + 3) and b.dtype == BF16
+        assert torch.equal(a, b), layout
+        weights = [net.conv1.weight, net.conv1.bias, net.conv2.weight, net.conv2.bias]
+        ga = torch.autograd.grad(a.float().square().sum(), weights)
+        gb = torch.autograd.grad(b.float().square().sum(), weights)
+        for x, y in zip(ga, gb, strict=True):
+            assert torch.equal(x, y), layout
 
 
 def test_bf16_agent_resumes_from_its_checkpoint_to_the_bit() -> None:
