@@ -454,6 +454,12 @@ def _cmd_train(argv: list[str]) -> int:
     base = TrainConfig()
     if scenario is not None:
         base = with_overrides(base, thesis_overrides(scenario))
+        source_preset = _transfer_from(scenario)
+        if source_preset and _option(argv, "--from") is None \
+                and _option(argv, "--transfer.from_run") is None:
+            print(f"train: {scenario} starts from a run of {source_preset} in the thesis (its "
+                  f"[train] transfer_from); without --from RUN it trains from scratch "
+                  f"(`counterdrone sweep` chains the two)", file=sys.stderr)
     parts = []
     if len(demos) >= 10:
         print("train: at most 9 --demos", file=sys.stderr)
@@ -491,6 +497,16 @@ def _cmd_train(argv: list[str]) -> int:
 
         demonstrations = Transitions.concat(parts)
     return main_train(argv, make_env, base, demonstrations)
+
+
+def _transfer_from(scenario: str) -> str | None:
+    """The preset a scenario's ``[train]`` table transfers from (None: none, or not a preset)."""
+    from scenarios.presets import resolve
+
+    try:
+        return resolve(scenario).extra.get("train", {}).get("transfer_from")
+    except (FileNotFoundError, KeyError, ValueError):
+        return None  # main_train names the unknown scenario
 
 
 def _option(argv: list[str], name: str) -> str | None:

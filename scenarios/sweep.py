@@ -10,6 +10,8 @@ A sweep file (TOML)::
                                        # and beta scaled to the thesis' ratio (see scaled_steps)
     cpus_per_run = 1                   # Ray CPUs per run; also the run's torch threads
     max_retries = 2                    # a run whose worker dies is started again (resumed)
+    transfer = true                    # runs whose preset names a transfer_from start from
+                                       # that preset's run of the same seed (see below)
 
     [set]                              # any `counterdrone train` option, for every run
     total_steps = 300
@@ -25,7 +27,15 @@ A sweep file (TOML)::
 Each run trains exactly as ``counterdrone train SCENARIO --out DIR`` with the preset's
 ``[train]`` table, then ``steps`` (scaled), then the sweep's ``[set]``, then the variant's
 ``set`` (later wins), and its folder is that of ``counterdrone train`` plus ``sweep-run.json``
-(status, evaluation). Running a sweep again skips finished runs (same settings) and resumes
+(status, evaluation).
+
+Transfer: a preset whose ``[train]`` table names ``transfer_from`` (the thesis' Chapter V
+cases 1.2, 1.4 and 2.2 start from the Baseline's weights, the last layer frozen) starts from the
+run of that preset with the same seed and variant in this sweep: Ray starts it when that run
+has finished, and it loads that run's best checkpoint (``transfer.from_run``). The source must
+be one of the sweep's scenarios, else the sweep is refused naming both; ``transfer = false``
+trains such presets from scratch, and a ``transfer.from_run`` in ``[set]`` or a variant names
+the source outright. Running a sweep again skips finished runs (same settings) and resumes
 unfinished ones from their last checkpoint (``agents.train.train`` resumes a folder it finds
 one in); a run whose settings changed is refused, naming it. Everything is checked before Ray
 starts: unknown keys, unknown scenarios, options TrainConfig does not have, an empty grid.
@@ -48,7 +58,7 @@ from pathlib import Path
 from typing import Any
 
 SWEEP_KEYS = {"name", "out", "scenarios", "seeds", "steps", "cpus_per_run", "max_retries",
-              "set", "variant", "evaluation"}
+              "transfer", "set", "variant", "evaluation"}
 VARIANT_KEYS = {"name", "set"}
 EVALUATION_KEYS = {"episodes", "scenarios"}
 RUN_FILE = "sweep-run.json"
@@ -74,6 +84,8 @@ class RunSpec:
     eval_episodes: int
     eval_scenarios: tuple[str, ...]
     threads: int
+    source: str | None = None
+    """Name of the run of this sweep this one transfers from (it starts when that finished)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -219,6 +231,13 @@ def build_sweep(data: Mapping[str, Any], src: str, base_dir: Path | None = None)
             resolve(sc)
         except (FileNotFoundError, KeyError, ValueError) as exc:
             raise SweepError(f"{src}: key 'evaluation.scenarios': {sc!r}: {exc}") from None
+    transfer = data.get("transfer", True)
+    if not isinstance(transfer, bool):
+        raise SweepError(f"{src}: key 'transfer': true or false, got {transfer!r}")
+    named = "transfer.from_run" in common or all(
+        "transfer.from_run" in vset for _, vset in parsed_variants)
+    sources = {} if not transfer or named else _transfer_sources(
+        [str(sc) for sc in scenarios], src)
     root = base_dir or Path.cwd()
     out = Path(data.get("out") or Path("runs") / "sweeps" / name)
     out = out if out.is_absolute() else root / out
@@ -228,18 +247,66 @@ def build_sweep(data: Mapping[str, Any], src: str, base_dir: Path | None = None)
         for seed in seeds:
             for vname, vset in parsed_variants:
                 rname = _run_name(str(sc), seed, vname)
+                overrides = {**scaled, **common, **vset, "seed": seed, "torch_threads": cpus,
+                             "progress": False}
+                source = None
+                if str(sc) in sources and "transfer.from_run" not in overrides:
+                    source = _run_name(sources[str(sc)], seed, vname)
+                    overrides["transfer.from_run"] = str(out / source)
                 runs.append(RunSpec(
                     name=rname, scenario=str(sc), seed=seed, variant=vname,
-                    overrides={**scaled, **common, **vset, "seed": seed, "torch_threads": cpus,
-                               "progress": False},
-                    out_dir=str(out / rname), eval_episodes=episodes,
-                    eval_scenarios=eval_scenarios, threads=cpus))
+                    overrides=overrides, out_dir=str(out / rname), eval_episodes=episodes,
+                    eval_scenarios=eval_scenarios, threads=cpus, source=source))
     names = [r.name for r in runs]
     if len(set(names)) != len(names):
         dup = next(n for n in names if names.count(n) > 1)
         raise SweepError(f"{src}: two runs would share the folder {dup!r}")
     return Sweep(name=name, out=out, runs=tuple(runs), cpus_per_run=cpus,
                  max_retries=retries)
+
+
+def _transfer_sources(scenarios: list[str], src: str) -> dict[str, str]:
+    """For each listed scenario whose preset names a ``transfer_from``, the listed scenario it
+    transfers from; SweepError where that preset is not listed, or the chain loops."""
+    from scenarios.presets import resolve
+
+    listed = {resolve(sc).name: sc for sc in scenarios}
+    out: dict[str, str] = {}
+    for sc in scenarios:
+        source = resolve(sc).extra.get("train", {}).get("transfer_from")
+        if not source:
+            continue
+        if source not in listed:
+            raise SweepError(
+                f"{src}: key 'scenarios': {sc!r} transfers from {source!r} (its preset's "
+                f"[train] transfer_from): list {source!r} too, set transfer.from_run, or set "
+                f"transfer = false to train it from scratch")
+        out[sc] = listed[source]
+    for start in out:
+        seen, cur = {start}, out.get(start)
+        while cur is not None:
+            if cur in seen:
+                raise SweepError(f"{src}: key 'scenarios': the transfer_from chain through "
+                                 f"{cur!r} loops")
+            seen.add(cur)
+            cur = out.get(cur)
+    return out
+
+
+def _in_dependency_order(runs: Sequence[RunSpec]) -> list[RunSpec]:
+    """The runs, each after the run it transfers from (otherwise in the sweep's order)."""
+    by_name = {r.name: r for r in runs}
+    done: dict[str, RunSpec] = {}
+
+    def visit(r: RunSpec) -> None:
+        if r.name in done:
+            return
+        if r.source is not None:
+            visit(by_name[r.source])
+        done[r.name] = r
+    for r in runs:
+        visit(r)
+    return list(done.values())
 
 
 def load_sweep(path: str | Path) -> Sweep:
@@ -286,9 +353,12 @@ def _settings(spec: RunSpec) -> dict[str, Any]:
                            "scenarios": list(spec.eval_scenarios)}}
 
 
-def execute_run(spec: RunSpec) -> dict[str, Any]:
+def execute_run(spec: RunSpec, *after: Any) -> dict[str, Any]:
     """Train (or resume) one run and test its best checkpoint; returns its summary row. This is
-    the body of the Ray task; it also runs in-process (tests, a single machine)."""
+    the body of the Ray task; it also runs in-process (tests, a single machine). ``after``:
+    the rows of the runs it waits for (its transfer source), passed so that Ray starts it once
+    they are done; not read."""
+    del after
     import torch
 
     from agents.checkpoint import atomic_write_json
@@ -320,7 +390,7 @@ def execute_run(spec: RunSpec) -> dict[str, Any]:
                 env.close()
     main = evaluation.get(spec.eval_scenarios[0] if spec.eval_scenarios else spec.scenario)
     row = {"name": spec.name, "dir": str(out), "scenario": spec.scenario, "seed": spec.seed,
-           "variant": spec.variant, "steps": result.steps,
+           "variant": spec.variant, "from": spec.source, "steps": result.steps,
            "wall_time_s": round(result.wall_time_s, 3),
            "evaluation": _short(main) if main is not None else None,
            "evaluations": {k: _short(v) for k, v in evaluation.items()}}
@@ -371,7 +441,12 @@ def run_sweep(sweep: Sweep, address: str | None = None, num_cpus: int | None = N
     try:
         task = ray.remote(execute_run).options(  # type: ignore[attr-defined]
             num_cpus=sweep.cpus_per_run, max_retries=sweep.max_retries)
-        pending = {task.remote(spec): spec for spec in sweep.runs}
+        refs: dict[str, Any] = {}
+        pending = {}
+        for spec in _in_dependency_order(sweep.runs):  # a transfer waits for its source
+            ref = task.remote(spec, *([refs[spec.source]] if spec.source else []))
+            refs[spec.name] = ref
+            pending[ref] = spec
         total = {spec.name: int(run_config(spec).total_steps) for spec in sweep.runs}
         rows: dict[str, dict[str, Any]] = {}
         say(f"sweep {sweep.name}: {len(pending)} runs on Ray {ray.__version__}"
@@ -383,10 +458,13 @@ def run_sweep(sweep: Sweep, address: str | None = None, num_cpus: int | None = N
                 try:
                     row = ray.get(ref)
                 except Exception as exc:  # noqa: BLE001 - a failed run is reported, not fatal
+                    error = f"{type(exc).__name__}: {exc}".splitlines()[0][:500]
+                    if spec.source and rows.get(spec.source, {}).get("status") in (
+                            None, "failed"):
+                        error = f"its transfer source {spec.source} did not finish ({error})"
                     row = {"name": spec.name, "dir": spec.out_dir, "scenario": spec.scenario,
-                           "seed": spec.seed, "variant": spec.variant, "status": "failed",
-                           "error": f"{type(exc).__name__}: {exc}".splitlines()[0][:500],
-                           "evaluation": None}
+                           "seed": spec.seed, "variant": spec.variant, "from": spec.source,
+                           "status": "failed", "error": error, "evaluation": None}
                 rows[spec.name] = row
                 ev = row.get("evaluation") or {}
                 say(f"  {spec.name}: {row['status']}"

@@ -135,8 +135,11 @@ def presets() -> list[dict[str, Any]]:
             env["random_heading"] = True
         train = {"algorithm": "ddqn", "replay": "prioritized", "dueling": dueling,
                  "steps": steps, "annealing_steps": anneal, "warmup_steps": 180}
-        if tl:
-            train["transfer_from"] = "thesis/ch6-model1"
+        if tl:  # Model-2 = Model-3 plus "the experiences from previous training": the
+            # replay memory of a run of the same observations (84 x 84, detection), as
+            # demonstrations, not weights (SPEC.md: transfer of experiences)
+            train["transfer_from"] = "thesis/ch6-model3"
+            train["transfer_experiences"] = True
         # Models with detection come twice: the box of the target's ground-truth projection
         # (an ideal detector), and ("-detector") the trained detector on the RGB frame, as
         # the thesis had it.
@@ -153,7 +156,9 @@ def presets() -> list[dict[str, Any]]:
                                f"{', teleport start' if start == 'teleport' else ''}"
                                f"{', random heading' if start == 'heading' else ''}.",
                 "seed": 60 + m, "neighbourhood": SUBURB_NEAR,
-                "learner": {"start": [0.0, 0.0, 4.0]}, "env": env_m, "train": train,
+                "learner": {"start": [0.0, 0.0, 4.0]}, "env": env_m,
+                "train": (dict(train, transfer_from=train["transfer_from"] + suffix)
+                          if "transfer_from" in train else train),
                 "drones": [{"role": "target", "start": [11.0, 0.0, 5.0], "behaviour": "hover"}],
             })
     # Chapter VII: DRL-2D and DRL-3D against stationary and moving targets (Table VII-3/4).

@@ -49,6 +49,9 @@ def thesis_overrides(scenario: str) -> dict[str, Any]:
         out["dqn.double"] = train["algorithm"] == "ddqn"
     if "freeze" in train:
         out["transfer.freeze"] = tuple(train["freeze"])
+    if train.get("transfer_experiences"):  # the source's replay memory, not its weights
+        out["transfer.weights"] = False
+        out["transfer.replay"] = True
     return out
 
 

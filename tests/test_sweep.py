@@ -205,6 +205,100 @@ def test_a_run_of_other_settings_in_the_folder_is_refused(short_scenario: str,
         run_sweep(sweep, num_cpus=2, say=lambda s: None)
 
 
+@pytest.fixture(scope="module")
+def transfer_scenario(short_scenario: str) -> str:
+    """A preset that starts from short-ch5's weights, its head frozen (as Chapter V's 2.2
+    starts from the Baseline)."""
+    path = Path(short_scenario).with_name("short-ch5-tl.toml")
+    text = Path(short_scenario).read_text().replace('name = "short-ch5"',
+                                                    'name = "short-ch5-tl"')
+    text = text.replace("[train]\n", '[train]\ntransfer_from = "short-ch5"\nfreeze = ["head"]\n')
+    assert 'transfer_from = "short-ch5"' in text
+    path.write_text(text)
+    return str(path)
+
+
+def test_a_preset_that_transfers_starts_from_its_sources_run(transfer_scenario: str,
+                                                             short_scenario: str,
+                                                             tmp_path: Path) -> None:
+    table = {**_sweep_table(transfer_scenario, tmp_path / "sw"),
+             "scenarios": [transfer_scenario, short_scenario]}
+    runs = {r.name: r for r in build_sweep(table, "t.toml").runs}
+    for seed in (0, 1):
+        tl, src = runs[f"short-ch5-tl-s{seed}"], runs[f"short-ch5-s{seed}"]
+        assert tl.source == src.name and src.source is None  # the same seed's run
+        assert tl.overrides["transfer.from_run"] == src.out_dir
+        assert run_config(tl).transfer.freeze == ("head",)  # the preset's [train] freeze
+    from scenarios.sweep import _in_dependency_order
+
+    order = [r.name for r in _in_dependency_order(list(runs.values()))]
+    assert order.index("short-ch5-s0") < order.index("short-ch5-tl-s0")
+    assert order.index("short-ch5-s1") < order.index("short-ch5-tl-s1")
+    # Without its source in the sweep: refused, naming both, unless told otherwise.
+    alone = {**table, "scenarios": [transfer_scenario]}
+    with pytest.raises(SweepError, match="'short-ch5' .*transfer = false"):
+        build_sweep(alone, "t.toml")
+    assert all(r.source is None and "transfer.from_run" not in r.overrides
+               for r in build_sweep({**alone, "transfer": False}, "t.toml").runs)
+    given = {**alone, "set": {**SETTINGS, "transfer.from_run": "runs/elsewhere"}}
+    (run,) = {r.source for r in build_sweep(given, "t.toml").runs}
+    assert run is None
+    with pytest.raises(SweepError, match="key 'transfer': true or false"):
+        build_sweep({**table, "transfer": "yes"}, "t.toml")
+    # The thesis' presets: Chapter V's transfer cases chain to the Baseline; Model-2 takes
+    # Model-3's experiences (replay memory), not weights.
+    ch5 = build_sweep(load_sweep_text("scenarios/sweeps/ch5.toml"), "ch5.toml")
+    assert {r.name: r.source for r in ch5.runs if r.source} == {
+        f"ch5-case{c}-s{s}": f"ch5-baseline-s{s}" for c in ("1.2", "1.4", "2.2")
+        for s in (0, 1, 2)}
+    m2 = next(r for r in build_sweep(load_sweep_text("scenarios/sweeps/ch6-models.toml"),
+                                     "ch6.toml").runs if r.name == "ch6-model2-s0")
+    assert m2.source == "ch6-model3-s0"
+    assert (run_config(m2).transfer.weights, run_config(m2).transfer.replay) == (False, True)
+
+
+def load_sweep_text(rel: str) -> dict:
+    import tomllib
+
+    return tomllib.loads((Path(__file__).resolve().parents[1] / rel).read_text())
+
+
+def test_ray_runs_a_transfer_after_its_source_and_reports_a_failed_source(
+        transfer_scenario: str, short_scenario: str, tmp_path: Path) -> None:
+    """On a local Ray (2 CPUs, so both runs could start at once): the transfer run starts when
+    its source has finished, from the source's best weights (its frozen head equals the
+    source's); a source that fails leaves its transfer failed, saying why."""
+    import ray
+    import torch
+
+    table = {**_sweep_table(transfer_scenario, tmp_path / "sw", [0]),
+             "scenarios": [transfer_scenario, short_scenario]}
+    sweep = build_sweep(table, "t.toml")
+    broken = build_sweep({**table, "out": str(tmp_path / "broken")}, "t.toml")
+    src_dir = Path(next(r for r in broken.runs if r.source is None).out_dir)
+    src_dir.parent.mkdir(parents=True)
+    src_dir.write_text("a file where the run's folder goes")  # the source cannot start
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    try:
+        summary = run_sweep(sweep, say=lambda s: None, poll_s=1.0)
+        failed = run_sweep(broken, say=lambda s: None, poll_s=1.0)
+    finally:
+        ray.shutdown()
+    rows = {r["name"]: r for r in summary["runs"]}
+    assert [r["status"] for r in summary["runs"]] == ["finished", "finished"]
+    assert rows["short-ch5-tl-s0"]["from"] == "short-ch5-s0"
+    best = torch.load(Path(rows["short-ch5-s0"]["dir"]) / "checkpoints" / "best.pt",
+                      weights_only=False)["agent"]["q"]
+    tl = torch.load(Path(rows["short-ch5-tl-s0"]["dir"]) / "checkpoints" / "last.pt",
+                    weights_only=False)["agent"]["q"]
+    assert torch.equal(tl["head.weight"], best["head.weight"])  # loaded, then frozen
+    assert not torch.equal(tl["dense1.weight"], best["dense1.weight"])  # then trained
+    status = {r["name"]: (r["status"], r.get("error", "")) for r in failed["runs"]}
+    assert status["short-ch5-s0"][0] == "failed"
+    assert status["short-ch5-tl-s0"][0] == "failed"
+    assert "its transfer source short-ch5-s0 did not finish" in status["short-ch5-tl-s0"][1]
+
+
 def test_report_of_a_folder_without_runs_is_an_error(tmp_path: Path) -> None:
     with pytest.raises(ReportError, match="not a run folder"):
         write_report([tmp_path], tmp_path / "out")

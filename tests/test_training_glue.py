@@ -20,6 +20,9 @@ def test_thesis_training_cases_map_onto_the_config():
     o22 = thesis_overrides("thesis/ch5-case2.2")
     assert o22["total_steps"] == 50000 and o22["epsilon.anneal_steps"] == 10000
     assert o22["transfer.freeze"] == ("head",) and o22["replay.prioritized"] is False
+    assert "transfer.replay" not in o22  # Chapter V transfers weights
+    o2 = thesis_overrides("thesis/ch6-model2")  # Chapter VI Model-2: experiences, not weights
+    assert (o2["transfer.weights"], o2["transfer.replay"]) == (False, True)
 
 
 def test_make_env_and_bad_names():
@@ -82,7 +85,7 @@ def test_expert_goes_round_the_obstacle_drone_the_direct_rule_flies_into():
     assert detour["success_rate"] == 1.0  # measured 20 of 20 (seeds 7000-7019), 18.8 steps
 
 
-def test_train_with_expert_demonstrations_cli(tmp_path):
+def test_train_with_expert_demonstrations_cli(tmp_path, capsys):
     from scenarios.cli import main
 
     out = tmp_path / "run"
@@ -93,6 +96,10 @@ def test_train_with_expert_demonstrations_cli(tmp_path):
 
     cfg = json.loads((out / "config.json").read_text())
     assert cfg["dqn"]["dqfd"] is True  # demonstrations switch DQfD on
+    # Model-2 takes Model-3's experiences in the thesis: without --from the user is told
+    err = capsys.readouterr().err
+    assert "starts from a run of thesis/ch6-model3" in err and "trains from scratch" in err
+    assert cfg["transfer"]["from_run"] is None
 
 
 def test_train_demos_from_two_scenarios_and_kept_evaluation_checkpoints(tmp_path, capsys):
