@@ -461,14 +461,45 @@ def tables(runs: list[Run]) -> dict[str, Any]:
         }
         rows.append(row)
     transfer = []
+    by_task = {(_preset_name(r.scenario), r.config.get("seed"), r.variant): r for r in runs}
     for r in runs:
         src = (r.config.get("transfer") or {}).get("from_run")
-        if src and (Path(src) / "metrics.csv").is_file():
+        if not src:
+            continue
+        # The thesis' metrics set a transfer run against the same task learned from scratch
+        # (Case 2.2 against 2.1), not against the run it started from (another task).
+        counterpart = _scratch_counterpart(r.scenario)
+        scratch = by_task.get((counterpart, r.config.get("seed"), r.variant))
+        entry: dict[str, Any] = {"run": r.name, "from": str(src), "scratch_scenario": counterpart,
+                                 "scratch": scratch.name if scratch else None, "metrics": None}
+        if scratch is not None:
             from agents.tl_metrics import compare
 
-            transfer.append({"run": r.name, "from": str(src),
-                             "metrics": compare(Path(src), r.path)})
+            entry["metrics"] = compare(scratch.path, r.path)
+        transfer.append(entry)
     return {"rows": rows, "transfer": transfer}
+
+
+def _preset_name(scenario: str) -> str:
+    """A scenario's preset name (a .toml path's ``name``), or the text where it resolves to
+    none any more."""
+    from scenarios.presets import resolve
+
+    try:
+        return resolve(scenario).name
+    except (FileNotFoundError, KeyError, ValueError):
+        return scenario
+
+
+def _scratch_counterpart(scenario: str) -> str | None:
+    """The preset of the same task trained from scratch (its ``[train]``
+    ``scratch_counterpart``), for the transfer metrics."""
+    from scenarios.presets import resolve
+
+    try:
+        return resolve(scenario).extra.get("train", {}).get("scratch_counterpart")
+    except (FileNotFoundError, KeyError, ValueError):
+        return None
 
 
 def _cell(stat: dict[str, float] | None, pct: bool = False) -> str:
@@ -489,6 +520,10 @@ def _thesis_cell(th: dict[str, Any] | None, key: str, pct: bool = False) -> str:
 
 def _number(v: float | None) -> str:
     return "-" if v is None else f"{v:.2f}"
+
+
+def _count(v: int | None) -> str:
+    return "-" if v is None else f"{v:,}"
 
 
 def markdown(tab: dict[str, Any]) -> str:
@@ -530,14 +565,24 @@ def markdown(tab: dict[str, Any]) -> str:
                 f"{_number(t['mean_return'])} ({_thesis_cell(th, 'test_mean_return')}) | "
                 f"{_number(t['mean_steps'])} | {times} | {crashes} |")
     if tab["transfer"]:
-        lines += ["", "| run | transferred from | jump-start (curve) | time to threshold "
-                      "shorter | last curve point: scratch / transfer |", "|---|---|---|---|---|"]
+        lines += ["", "| run | transferred from | against (from scratch) | jump-start: curve / "
+                      "first greedy evaluation | curve reaches the threshold (steps): scratch "
+                      "/ transfer | crashed training episodes: scratch / transfer | last curve "
+                      "point: scratch / transfer |", "|---|---|---|---|---|---|---|"]
         for t in tab["transfer"]:
             m = t["metrics"]
-            lines.append(f"| {t['run']} | {t['from']} | {m['jump_start_curve']} | "
-                         f"{m['time_to_threshold_shorter']} | "
-                         f"{m['scratch']['last_curve_point']} / "
-                         f"{m['transfer']['last_curve_point']} |")
+            if m is None:
+                why = (f"no run of {t['scratch_scenario']} with its seed among the inputs"
+                       if t["scratch_scenario"] else "its preset names no scratch counterpart")
+                lines.append(f"| {t['run']} | {t['from']} | {why} | - | - | - | - |")
+                continue
+            a, b = m["scratch"], m["transfer"]
+            lines.append(
+                f"| {t['run']} | {t['from']} | {t['scratch']} | {_number(m['jump_start_curve'])}"
+                f" / {_number(m['jump_start_first_eval'])} | "
+                f"{_count(a['time_to_threshold_steps'])} / {_count(b['time_to_threshold_steps'])}"
+                f" | {a['crashed_episodes']} / {b['crashed_episodes']} | "
+                f"{_number(a['last_curve_point'])} / {_number(b['last_curve_point'])} |")
     return "\n".join(lines) + "\n"
 
 

@@ -102,8 +102,10 @@ def presets() -> list[dict[str, Any]]:
                            "behaviour": "random_walk", "region": [[55.0, 65.0], [-4.0, 4.0]]})
         train: dict[str, Any] = {"algorithm": "ddqn", "replay": "uniform", "steps": steps,
                                  "annealing_steps": anneal, "dueling": False}
-        if source:
-            train.update({"transfer_from": f"thesis/{source}", "freeze": ["head"]})
+        if source:  # the transfer metrics compare it with the same task from scratch
+            scratch = {"case1.2": "case1.1", "case1.4": "case1.3", "case2.2": "case2.1"}[key]
+            train.update({"transfer_from": f"thesis/{source}", "freeze": ["head"],
+                          "scratch_counterpart": f"thesis/ch5-{scratch}"})
         p: dict[str, Any] = {
             "source": "thesis Chapter V, Table V-2", "name": f"thesis/ch5-{key}",
             "description": f"Chapter V {desc}.", "seed": 50 + len(ps),

@@ -212,7 +212,8 @@ def transfer_scenario(short_scenario: str) -> str:
     path = Path(short_scenario).with_name("short-ch5-tl.toml")
     text = Path(short_scenario).read_text().replace('name = "short-ch5"',
                                                     'name = "short-ch5-tl"')
-    text = text.replace("[train]\n", '[train]\ntransfer_from = "short-ch5"\nfreeze = ["head"]\n')
+    text = text.replace("[train]\n", '[train]\ntransfer_from = "short-ch5"\nfreeze = ["head"]\n'
+                        'scratch_counterpart = "short-ch5"\n')  # the same task, here
     assert 'transfer_from = "short-ch5"' in text
     path.write_text(text)
     return str(path)
@@ -293,6 +294,21 @@ def test_ray_runs_a_transfer_after_its_source_and_reports_a_failed_source(
                     weights_only=False)["agent"]["q"]
     assert torch.equal(tl["head.weight"], best["head.weight"])  # loaded, then frozen
     assert not torch.equal(tl["dense1.weight"], best["dense1.weight"])  # then trained
+    # The report's transfer metrics set the transfer run against its scratch counterpart.
+    from agents.tl_metrics import compare
+
+    index = write_report([tmp_path / "sw"], tmp_path / "report")
+    (entry,) = index["tables"]["transfer"]
+    assert (entry["run"], entry["scratch"]) == ("short-ch5-tl-s0", "short-ch5-s0")
+    want = compare(Path(rows["short-ch5-s0"]["dir"]), Path(rows["short-ch5-tl-s0"]["dir"]))
+    assert entry["metrics"] == json.loads(json.dumps(want))
+    md = (tmp_path / "report" / "tables.md").read_text()
+    crashed = (want["scratch"]["crashed_episodes"], want["transfer"]["crashed_episodes"])
+    assert f"| {crashed[0]} / {crashed[1]} |" in md
+    alone = write_report([Path(rows["short-ch5-tl-s0"]["dir"])], tmp_path / "report-tl")
+    assert alone["tables"]["transfer"][0]["metrics"] is None
+    assert "no run of short-ch5 with its seed among the inputs" in (
+        tmp_path / "report-tl" / "tables.md").read_text()
     status = {r["name"]: (r["status"], r.get("error", "")) for r in failed["runs"]}
     assert status["short-ch5-s0"][0] == "failed"
     assert status["short-ch5-tl-s0"][0] == "failed"
