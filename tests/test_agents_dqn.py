@@ -208,8 +208,12 @@ def test_dqfd_pretraining_imitates_the_demonstrator() -> None:
     greedy = evaluate(agent, GridChaseEnv(), 100, seed=500)
     expert = evaluate(expert_action, GridChaseEnv(), 100, seed=500)
     assert expert["success_rate"] == 1.0
-    assert greedy["success_rate"] >= 0.95  # measured 0.99
-    assert greedy["mean_steps"] <= expert["mean_steps"] + 0.3  # measured 3.24 vs 3.20
+    assert greedy["success_rate"] >= 0.95  # measured 0.99 (AVX2), 0.98 (AVX512)
+    # Its catches as quick as the expert's. (Not the mean over all episodes: one timeout
+    # among 100 moves it by 0.2 steps, and which episodes fail moves with the CPU's float
+    # arithmetic: 3.24 steps on an AVX2 CPU, 3.59 on an AVX512 one, the expert's 3.20.)
+    t, te = greedy["time_to_catch_s"], expert["time_to_catch_s"]
+    assert t["median"] == te["median"] and t["worst"] <= te["worst"] + 1.0  # one move
 
 
 def test_state_dict_round_trip() -> None:
