@@ -574,11 +574,12 @@ def markdown(tab: dict[str, Any]) -> str:
             if m is None:
                 why = (f"no run of {t['scratch_scenario']} with its seed among the inputs"
                        if t["scratch_scenario"] else "its preset names no scratch counterpart")
-                lines.append(f"| {t['run']} | {t['from']} | {why} | - | - | - | - |")
+                lines.append(f"| {t['run']} | {Path(t['from']).name} | {why} | - | - | - | - |")
                 continue
             a, b = m["scratch"], m["transfer"]
             lines.append(
-                f"| {t['run']} | {t['from']} | {t['scratch']} | {_number(m['jump_start_curve'])}"
+                f"| {t['run']} | {Path(t['from']).name} | {t['scratch']} | "
+                f"{_number(m['jump_start_curve'])}"
                 f" / {_number(m['jump_start_first_eval'])} | "
                 f"{_count(a['time_to_threshold_steps'])} / {_count(b['time_to_threshold_steps'])}"
                 f" | {a['crashed_episodes']} / {b['crashed_episodes']} | "
