@@ -469,7 +469,8 @@ def tables(runs: list[Run]) -> dict[str, Any]:
         # The thesis' metrics set a transfer run against the same task learned from scratch
         # (Case 2.2 against 2.1), not against the run it started from (another task).
         counterpart = _scratch_counterpart(r.scenario)
-        scratch = by_task.get((counterpart, r.config.get("seed"), r.variant))
+        scratch = (by_task.get((counterpart, r.config.get("seed"), r.variant))
+                   if counterpart else None)
         entry: dict[str, Any] = {"run": r.name, "from": str(src), "scratch_scenario": counterpart,
                                  "scratch": scratch.name if scratch else None, "metrics": None}
         if scratch is not None:
