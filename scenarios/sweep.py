@@ -471,8 +471,9 @@ def run_sweep(sweep: Sweep, address: str | None = None, num_cpus: int | None = N
                     + (f", success {ev['success_rate']:.0%}" if "success_rate" in ev else "")
                     + (f" ({row['error']})" if "error" in row else ""))
             if not done:
-                say("  " + "; ".join(f"{s.name} {_progress(s)}/{total[s.name]}"
-                                     for s in pending.values()))
+                say("  " + "; ".join(
+                    f"{s.name} waits for {s.source}" if s.source and s.source not in rows
+                    else f"{s.name} {_progress(s)}/{total[s.name]}" for s in pending.values()))
         version = ray.__version__
     finally:
         if started_here:

@@ -279,15 +279,17 @@ def test_ray_runs_a_transfer_after_its_source_and_reports_a_failed_source(
     src_dir = Path(next(r for r in broken.runs if r.source is None).out_dir)
     src_dir.parent.mkdir(parents=True)
     src_dir.write_text("a file where the run's folder goes")  # the source cannot start
+    said: list[str] = []
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
     try:
-        summary = run_sweep(sweep, say=lambda s: None, poll_s=1.0)
+        summary = run_sweep(sweep, say=said.append, poll_s=1.0)
         failed = run_sweep(broken, say=lambda s: None, poll_s=1.0)
     finally:
         ray.shutdown()
     rows = {r["name"]: r for r in summary["runs"]}
     assert [r["status"] for r in summary["runs"]] == ["finished", "finished"]
     assert rows["short-ch5-tl-s0"]["from"] == "short-ch5-s0"
+    assert any("short-ch5-tl-s0 waits for short-ch5-s0" in line for line in said)
     best = torch.load(Path(rows["short-ch5-s0"]["dir"]) / "checkpoints" / "best.pt",
                       weights_only=False)["agent"]["q"]
     tl = torch.load(Path(rows["short-ch5-tl-s0"]["dir"]) / "checkpoints" / "last.pt",
