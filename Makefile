@@ -7,7 +7,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed-stamp
 DEMO_OUT ?= out/demo
 
-.PHONY: demo validate test lint typecheck clean venv
+.PHONY: demo validate test lint typecheck mutation-check clean venv
 
 venv: $(STAMP)
 
@@ -43,6 +43,11 @@ typecheck: $(STAMP)
 
 test: lint typecheck
 	$(BIN)/pytest -q
+
+# Drift between the compiled OFFBOARD tick and the commander: each mutation of one rule on
+# one side must fail a test (a few minutes; not part of `make test`).
+mutation-check: $(STAMP)
+	$(BIN)/python tests/mutation_check.py
 
 clean:
 	rm -rf $(VENV) out .pytest_cache .mypy_cache .ruff_cache *.egg-info

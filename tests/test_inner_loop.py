@@ -14,6 +14,7 @@ import math
 import os
 import random
 import warnings
+from pathlib import Path
 from typing import Any
 
 import pytest
@@ -630,9 +631,9 @@ def test_compiled_tick_yaw_lead_bound_as_the_commander() -> None:
 def test_compiled_tick_hands_the_land_detector_to_python_at_its_thresholds() -> None:
     """Slow near the ground with a descending setpoint: each land-detector condition (the
     velocity setpoint's LAND_DESCEND_VEL_M_S, the position setpoint's LAND_DESCEND_BELOW_M,
-    the low thrust LAND_LOW_THRUST_FRACTION, LNDMC_Z_VEL_MAX, LNDMC_XY_VEL_MAX) just met and
-    just missed, the others met: the compiled tick declines exactly where the reference's
-    land detector starts counting, and otherwise flies the same tick."""
+    the low thrust LAND_LOW_THRUST_FRACTION, LNDMC_Z_VEL_MAX, LNDMC_XY_VEL_MAX) just met, just
+    missed and exactly on its threshold, the others met: the compiled tick declines exactly
+    where the reference's land detector starts counting, and otherwise flies the same tick."""
     from autopilot_emulator import commander as cm
     from autopilot_emulator.messages import IGNORE_YAW_RATE
     from sim_bridge.frames import M_TO_FT
@@ -651,10 +652,11 @@ def test_compiled_tick_hands_the_land_detector_to_python_at_its_thresholds() -> 
     cases: list[_Case] = []
     for i in range(1200):
         which = i % 5
-        below, above = near({0: cm.LAND_DESCEND_VEL_M_S, 1: cm.LAND_DESCEND_BELOW_M, 2: low,
-                             3: p["LNDMC_Z_VEL_MAX"], 4: p["LNDMC_XY_VEL_MAX"]}[which])
-        hit = rng.random() < 0.5
-        value = (below, above)[hit]
+        at = {0: cm.LAND_DESCEND_VEL_M_S, 1: cm.LAND_DESCEND_BELOW_M, 2: low,
+              3: p["LNDMC_Z_VEL_MAX"], 4: p["LNDMC_XY_VEL_MAX"]}[which]
+        below, above = near(at)
+        pick = rng.random()  # on the threshold itself too: a strict test against an inclusive
+        value = below if pick < 0.4 else above if pick < 0.8 else at
         vz_fps = rng.uniform(-0.2, 0.2) * M_TO_FT
         vh = rng.uniform(0.0, 1.4)
         thrust = low if rng.random() < 0.5 else rng.uniform(0.05, low)
@@ -800,3 +802,22 @@ def test_the_build_cache_key_covers_every_source_and_header(
         with monkeypatch.context() as m:
             m.setattr(compiled, name, (str(copy),))
             assert compiled._build() != own, name
+
+
+def test_every_mutation_of_the_drift_check_still_applies() -> None:
+    """tests/mutation_check.py (``make mutation-check``) mutates one rule at a time on one
+    side: each text it replaces must still occur exactly once in its file, or the check would
+    stop mutating what it claims to."""
+    from tests import mutation_check
+
+    root = Path(__file__).resolve().parent.parent
+    sides: collections.Counter[str] = collections.Counter()
+    for m in mutation_check.MUTATIONS:
+        text = (root / m.path).read_text()
+        assert text.count(m.old) == 1, (m.name, m.path)
+        assert m.new != m.old
+        sides[m.path] += 1
+    assert sides["autopilot_emulator/inner_loop.c"] >= 3
+    assert sides["autopilot_emulator/commander.py"] >= 3
+    for t in mutation_check.TESTS:
+        assert (root / t).is_file(), t
