@@ -163,10 +163,18 @@ class DQNConfig:
     frozen_layers: tuple[str, ...] = ()
     """JNN layers kept fixed (transfer learning; the thesis froze 'head')."""
     precision: Precision = "auto"
-    """Learner arithmetic: 'fp32' (the reference), 'bf16' (bf16 forward and backward on fp32
+    """Learner arithmetic: 'fp32', 'bf16' (bf16 forward and backward on fp32
     master weights, Adam and target; agents/mixed_precision.py) or
     'auto' (bf16 where the CPU has AVX512-BF16/AMX and the JNN has >= 1 M parameters, else
     fp32). Acting is fp32 on every path; checkpoints are the same on both."""
+    reference: bool = False
+    """Learn with the plain fp32 step: the JNN's modules as written (conv1 by oneDNN's
+    1-channel convolution, a forward per network), glibc's default heap. What ``bench
+    --learner`` measures the default against; needs ``precision`` 'fp32' or 'auto' (then
+    fp32). Otherwise the fp32 step runs conv1 as one GEMM over the images' 4x4 patches (its
+    output channels-last into conv2, whose backward oneDNN runs 2-3x faster so), cuts the next
+    states' patches once for the online and the target network, and keeps freed buffers in
+    the process (``reuse_heap``): the same function in fp32, other rounding."""
 
 
 def td_targets(
@@ -252,7 +260,10 @@ class DQNAgent:
         self.network_config = network or NetworkConfig()
         torch.manual_seed(seed)
         self.q: JNN = build_jnn(observation_space, action_space, self.network_config)
-        self.precision = resolve_precision(self.config.precision, count_parameters(self.q))
+        if self.config.reference and self.config.precision == "bf16":
+            raise ValueError("the reference learner is fp32: precision 'bf16' with reference")
+        self.precision = ("fp32" if self.config.reference else
+                          resolve_precision(self.config.precision, count_parameters(self.q)))
         """The arithmetic the learner runs ('fp32' or 'bf16'), ``config.precision`` resolved."""
         self.target: JNN = copy.deepcopy(self.q)
         self.target.requires_grad_(False)
@@ -319,6 +330,27 @@ class DQNAgent:
             q_online = self.q(image, scal) if self.config.double else q_target
         return q_online, q_target
 
+    def _forward_fp32(
+        self, batch: Batch, images: list[np.ndarray], scalars: list[np.ndarray]
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Q(s, .) (with grad), online and target Q of the next states, fp32, conv1 as a GEMM
+        over the images' patches (``JNN.features_patches``), the next states' patches cut
+        once for both networks."""
+        image = torch.as_tensor(np.concatenate(images) if len(images) > 1 else images[0])
+        scal = torch.as_tensor(np.concatenate(scalars) if len(scalars) > 1 else scalars[0])
+        f32 = torch.float32
+        with torch.no_grad():
+            patches = self.target.conv1_patches(image, f32)
+            q_target = self.target.q_from_features(self.target.features_from_patches(*patches),
+                                                   scal)
+            q_online = (self.q.q_from_features(self.q.features_from_patches(*patches), scal)
+                        if self.config.double else q_target)
+        cur_image, cur_scal = obs_to_tensors({"image": batch.image, "scalars": batch.scalars}, True)
+        q_cur = self.q.q_from_features(
+            self.q.features_from_patches(*self.q.conv1_patches(cur_image, f32)), cur_scal)
+        self.last_q_dtype = q_cur.dtype
+        return q_cur, q_online, q_target
+
     def _forward_bf16(
         self, batch: Batch, images: list[np.ndarray], scalars: list[np.ndarray]
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -372,6 +404,8 @@ class DQNAgent:
             scalars.append(batch.next_scalars_n)
         if self.precision == "bf16":
             q_all, q_online_next, q_target_next = self._forward_bf16(batch, images, scalars)
+        elif not cfg.reference:
+            q_all, q_online_next, q_target_next = self._forward_fp32(batch, images, scalars)
         else:
             q_online_next, q_target_next = self._bootstrap_q(images, scalars)
             q_all = self.q(*obs_to_tensors({"image": batch.image, "scalars": batch.scalars}, True))
@@ -481,7 +515,7 @@ class DQNAgent:
     def learn(self, memory: ReplayBuffer, rng: np.random.Generator, step: int) -> TrainStats:
         """Sample a batch, take a gradient step and refresh the sampled rows' priorities."""
         batch = memory.sample(self.config.batch_size, rng, step)
-        with reuse_heap() if self.precision == "bf16" else contextlib.nullcontext():
+        with contextlib.nullcontext() if self.config.reference else reuse_heap():
             stats = self.train_step(batch)
         memory.update_priorities(batch.indices, stats.td_errors)
         return stats

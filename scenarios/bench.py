@@ -239,9 +239,11 @@ def _interleaved_ratio(row_a: tuple[str, ...], row_b: tuple[str, ...], steps: in
 
 # ------------------------------------------------------------------------------ the learner
 def _learner_setup(precision: str, image_shape: tuple[int, ...], n_scalars: int,
-                   n_actions: int, rows: int, seed: int) -> tuple[Any, Any, np.random.Generator]:
+                   n_actions: int, rows: int, seed: int, reference: bool = False
+                   ) -> tuple[Any, Any, np.random.Generator]:
     """A Model-1 agent (the thesis config: DDQN, dueling 'avg', batch 32, Adam, tau) of
-    ``precision`` and a prioritized memory of ``rows`` random transitions."""
+    ``precision`` (the plain fp32 step where ``reference``) and a prioritized memory of
+    ``rows`` random transitions."""
     from agents.dqn import DQNAgent, DQNConfig
     from agents.networks import NetworkConfig
     from agents.replay import ReplayConfig, make_replay
@@ -251,7 +253,8 @@ def _learner_setup(precision: str, image_shape: tuple[int, ...], n_scalars: int,
         "scalars": gym.spaces.Box(-1000.0, 1000.0, (n_scalars,), np.float32),
     })
     agent = DQNAgent(space, gym.spaces.Discrete(n_actions), NetworkConfig(dueling=True),
-                     DQNConfig(double=True, precision=precision), seed=seed)  # type: ignore[arg-type]
+                     DQNConfig(double=True, precision=precision,  # type: ignore[arg-type]
+                               reference=reference), seed=seed)
     memory = make_replay(ReplayConfig(prioritized=True), image_shape, n_scalars)
     rng = np.random.default_rng(seed)
     for i in range(rows):
@@ -265,13 +268,15 @@ def _learner_setup(precision: str, image_shape: tuple[int, ...], n_scalars: int,
 
 
 def _learner_worker(conn: Any, precision: str, image_shape: tuple[int, ...], n_scalars: int,
-                    n_actions: int, rows: int, seed: int, threads: int) -> None:
+                    n_actions: int, rows: int, seed: int, threads: int,
+                    reference: bool = False) -> None:
     """One path of ``bench_learner`` in its own process: on each message ``steps``, that many
     ``learn`` calls; answers (CPU seconds, wall seconds). Sends its precision first."""
     import torch
 
     torch.set_num_threads(threads)
-    agent, memory, rng = _learner_setup(precision, image_shape, n_scalars, n_actions, rows, seed)
+    agent, memory, rng = _learner_setup(precision, image_shape, n_scalars, n_actions, rows, seed,
+                                        reference)
     for _ in range(2):  # warm-up: first-call allocations and oneDNN kernel set-up
         agent.learn(memory, rng, 1000)
     from agents.networks import count_parameters
@@ -287,14 +292,15 @@ def _learner_worker(conn: Any, precision: str, image_shape: tuple[int, ...], n_s
 def bench_learner(steps: int = 10, rounds: int = 5, image_shape: tuple[int, ...] = (1, 144, 256),
                   n_scalars: int = 4, n_actions: int = 5, rows: int = 1000, seed: int = 0
                   ) -> dict[str, Any]:
-    """Gradient steps per second of the fp32 reference and the default learner (``precision``
-    'auto'), Model-1 network and batch by default, measured in one run: ``rounds`` rounds of
-    ``steps`` ``learn`` calls (sample, forward, backward, Adam, target update, priorities),
-    the two paths alternating; per path the median round. Each path runs in its own fresh
-    process (as ``counterdrone train`` does), so process-wide state one path sets (the default
-    path's allocator settings, oneDNN caches) does not reach the other; they never run at the
-    same time. The rate is per second of the worker's CPU time (the machines are shared; the
-    learner runs ``TrainConfig.torch_threads`` torch threads, as training does);
+    """Gradient steps per second of the fp32 reference (``DQNConfig.reference``: the plain
+    autograd step) and the default learner (``precision`` 'auto'), Model-1 network and batch
+    by default, measured in one run: ``rounds`` rounds of ``steps`` ``learn`` calls (sample,
+    forward, backward, Adam, target update, priorities), the two paths alternating; per path
+    the median round. Each path runs in its own fresh process (as ``counterdrone train``
+    does), so process-wide state one path sets (the default path's allocator settings, oneDNN
+    caches) does not reach the other; they never run at the same time. The rate is per second
+    of the worker's CPU time (the machines are shared; the learner runs
+    ``TrainConfig.torch_threads`` torch threads, as training does);
     ``wall_gradient_steps_per_s`` is the same from the wall clock."""
     import multiprocessing
 
@@ -310,7 +316,8 @@ def bench_learner(steps: int = 10, rounds: int = 5, image_shape: tuple[int, ...]
         for name, precision in (("reference", "fp32"), ("default", "auto")):
             parent, child = ctx.Pipe()
             proc = ctx.Process(target=_learner_worker, daemon=True, args=(
-                child, precision, image_shape, n_scalars, n_actions, rows, seed, threads))
+                child, precision, image_shape, n_scalars, n_actions, rows, seed, threads,
+                name == "reference"))
             proc.start()
             workers[name] = (proc, parent)
         for name, (_, conn) in workers.items():
@@ -338,6 +345,7 @@ def bench_learner(steps: int = 10, rounds: int = 5, image_shape: tuple[int, ...]
     for name in workers:
         out[name] = {
             "precision": info[name][0],
+            "step": "reference" if name == "reference" else "fused",
             "gradient_steps_per_s": steps / float(np.median(cpu[name])),
             "wall_gradient_steps_per_s": steps / float(np.median(wall[name])),
         }

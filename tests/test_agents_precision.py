@@ -60,9 +60,10 @@ def _batch(image_shape: tuple[int, ...], n: int = 16, seed: int = 0) -> Batch:
 
 def _pair(config: DQNConfig, image_shape: tuple[int, ...] = (36, 64),
           network: NetworkConfig | None = None) -> tuple[DQNAgent, DQNAgent]:
-    """fp32 and bf16 agents with the same initial weights."""
+    """The fp32 reference and a bf16 agent with the same initial weights."""
     space, actions = _space(image_shape), gym.spaces.Discrete(4)
-    ref = DQNAgent(space, actions, network, DQNConfig(**{**config.__dict__, "precision": "fp32"}))
+    ref = DQNAgent(space, actions, network,
+                   DQNConfig(**{**config.__dict__, "precision": "fp32", "reference": True}))
     fast = DQNAgent(space, actions, network, DQNConfig(**{**config.__dict__, "precision": "bf16"}))
     fast.load_state_dict(ref.state_dict())
     return ref, fast
@@ -170,6 +171,62 @@ def test_bf16_training_tracks_fp32_over_steps() -> None:
     assert fast.gradient_steps == ref.gradient_steps == 50
 
 
+@pytest.mark.parametrize("config", [
+    DQNConfig(),
+    DQNConfig(double=False),
+    DQNConfig(n_step_td=True),
+    DQNConfig(dqfd=True, grad_clip_norm=0.5),
+], ids=["ddqn", "dqn", "n_step", "dqfd_clipped"])
+@pytest.mark.parametrize("shape,layout", [
+    ((36, 64), "channels_first"), ((30, 102), "thesis_keras"), ((2, 31, 100), "channels_first"),
+])
+def test_default_fp32_step_is_the_reference_step(config: DQNConfig, shape: tuple[int, ...],
+                                                 layout: str) -> None:
+    """The default fp32 learner (conv1 as a patch GEMM, the next states' patches shared, the
+    process heap kept) computes the reference's loss, TD errors and gradients up to fp32
+    rounding, and three steps leave the same weights, online and target."""
+    space, actions = _space(shape), gym.spaces.Discrete(4)
+    net = NetworkConfig(dueling=True, conv_layout=layout)  # type: ignore[arg-type]
+    ref = DQNAgent(space, actions, net, dataclasses.replace(config, precision="fp32",
+                                                            reference=True))
+    fast = DQNAgent(space, actions, net, dataclasses.replace(config, precision="fp32"))
+    fast.load_state_dict(ref.state_dict())
+    assert ref.precision == fast.precision == "fp32"
+    batches = [_batch(shape, seed=k) for k in range(3)]
+    loss_ref, stats_ref = ref.compute_loss(batches[0])
+    loss_fast, stats_fast = fast.compute_loss(batches[0])
+    assert loss_fast.item() == pytest.approx(loss_ref.item(), rel=1e-5, abs=1e-7)
+    np.testing.assert_allclose(stats_fast.td_errors, stats_ref.td_errors, rtol=1e-4, atol=1e-6)
+    loss_ref.backward()
+    loss_fast.backward()
+    grads_ref, grads_fast = ref.parameter_gradients(), fast.parameter_gradients()
+    assert set(grads_ref) == set(grads_fast) == {name for name, _ in ref.q.named_parameters()}
+    for name, g in grads_ref.items():
+        scale = g.abs().max().item()
+        np.testing.assert_allclose(grads_fast[name].numpy(), g.numpy(), rtol=0,
+                                   atol=1e-4 * scale + 1e-9, err_msg=name)
+    ref.optimizer.zero_grad(set_to_none=True)
+    fast.optimizer.zero_grad(set_to_none=True)
+    for b in batches:
+        ref.train_step(b)
+        fast.train_step(b)
+    for net_ref, net_fast in ((ref.q, fast.q), (ref.target, fast.target)):
+        for (name, a), b in zip(net_ref.named_parameters(), net_fast.parameters(), strict=True):
+            np.testing.assert_allclose(b.detach().numpy(), a.detach().numpy(), rtol=1e-4,
+                                       atol=1e-5, err_msg=name)
+    moved = max((a - b).abs().max().item() for a, b in
+                zip(ref.q.parameters(), DQNAgent(space, actions, net, dataclasses.replace(
+                    config, precision="fp32", reference=True)).q.parameters(), strict=True))
+    assert moved > 5e-4  # the steps moved the weights (3 Adam steps of lr 2.5e-4: 7.5e-4)
+
+
+def test_the_reference_learner_is_fp32() -> None:
+    space, actions = _space((36, 64)), gym.spaces.Discrete(4)
+    assert DQNAgent(space, actions, config=DQNConfig(reference=True)).precision == "fp32"
+    with pytest.raises(ValueError, match="reference learner is fp32"):
+        DQNAgent(space, actions, config=DQNConfig(precision="bf16", reference=True))
+
+
 @pytest.mark.parametrize("shape,layout", [
     ((144, 256), "channels_first"), ((30, 100), "thesis_keras"), ((2, 30, 101), "channels_first"),
     ((2, 31, 100), "channels_first"), ((30, 102), "channels_first"),
@@ -220,6 +277,7 @@ def test_bench_learner_json_shape(monkeypatch: pytest.MonkeyPatch,
     learner = result["learner"]
     assert set(learner) >= {"reference", "default", "ratio", "network"}
     assert learner["reference"]["precision"] == "fp32"
+    assert (learner["reference"]["step"], learner["default"]["step"]) == ("reference", "fused")
     assert learner["default"]["precision"] in ("fp32", "bf16")
     for path in ("reference", "default"):
         assert learner[path]["gradient_steps_per_s"] > 0
