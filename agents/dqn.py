@@ -32,7 +32,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from agents.mixed_precision import BF16, Bf16Learner, dense_rows16
+from agents.mixed_precision import BF16, Bf16Learner, Dense1Rows, dense_rows
 from agents.networks import JNN, NetworkConfig, build_jnn, count_parameters
 from agents.replay import Batch, ReplayBuffer
 
@@ -276,6 +276,8 @@ class DQNAgent:
         self._bf16 = (Bf16Learner(self.q, self.target, self.optimizer)
                       if self.precision == "bf16" else None)
         """The bf16 path's buffers and shadow networks (None on the fp32 path)."""
+        self._dense1_grad: tuple[torch.Tensor, torch.Tensor] | None = None
+        """The fused fp32 step's dense1 weight and bias gradient, kept from step to step."""
         if self.config.frozen_layers:
             self.freeze(self.config.frozen_layers)
 
@@ -333,23 +335,45 @@ class DQNAgent:
     def _forward_fp32(
         self, batch: Batch, images: list[np.ndarray], scalars: list[np.ndarray]
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Q(s, .) (with grad), online and target Q of the next states, fp32, conv1 as a GEMM
-        over the images' patches (``JNN.features_patches``), the next states' patches cut
-        once for both networks."""
+        """Q(s, .) (with grad), online and target Q of the next states, fp32, in the bf16
+        path's passes: conv1 as a GEMM over the images' patches, each convolution with its
+        ReLU one oneDNN kernel (``dense_rows``), the next states' patches cut once for both
+        networks, the online net's dense1 one GEMM over the current and next-state rows with
+        its weight's gradient from the current rows only, written into a buffer kept from step
+        to step (``_attach_dense1_grads`` hands it to Adam)."""
         image = torch.as_tensor(np.concatenate(images) if len(images) > 1 else images[0])
         scal = torch.as_tensor(np.concatenate(scalars) if len(scalars) > 1 else scalars[0])
         f32 = torch.float32
-        with torch.no_grad():
-            patches = self.target.conv1_patches(image, f32)
-            q_target = self.target.q_from_features(self.target.features_from_patches(*patches),
-                                                   scal)
-            q_online = (self.q.q_from_features(self.q.features_from_patches(*patches), scal)
-                        if self.config.double else q_target)
+        q, tgt = self.q, self.target
         cur_image, cur_scal = obs_to_tensors({"image": batch.image, "scalars": batch.scalars}, True)
-        q_cur = self.q.q_from_features(
-            self.q.features_from_patches(*self.q.conv1_patches(cur_image, f32)), cur_scal)
+        x_cur = dense_rows(q, cur_scal, q.conv1_patches(cur_image, f32))
+        with torch.no_grad():
+            patches = tgt.conv1_patches(image, f32)
+            q_target = tgt.q_from_dense1(tgt.dense1(dense_rows(tgt, scal, patches)))
+            rest = dense_rows(q, scal, patches) if self.config.double else None
+        if self._dense1_grad is None:
+            self._dense1_grad = (torch.empty_like(q.dense1.weight),
+                                 torch.empty_like(q.dense1.bias))
+        rows = q.q_from_dense1(Dense1Rows.apply(x_cur, rest, q.dense1.weight, q.dense1.bias,
+                                                *self._dense1_grad))
+        b = x_cur.shape[0]
+        q_cur = rows[:b]
+        q_online = rows[b:].detach() if self.config.double else q_target
         self.last_q_dtype = q_cur.dtype
         return q_cur, q_online, q_target
+
+    def _attach_dense1_grads(self) -> None:
+        """After a backward pass of the fused fp32 step: dense1's gradient, which the step
+        wrote into its buffer, becomes the parameters' ``.grad`` (added to what autograd left
+        there: DQfD's L2 term)."""
+        if self._dense1_grad is None or not self.q.dense1.weight.requires_grad:
+            return
+        for p, g in zip((self.q.dense1.weight, self.q.dense1.bias), self._dense1_grad,
+                        strict=True):
+            if p.grad is None:
+                p.grad = g
+            elif p.grad is not g:
+                p.grad.add_(g)
 
     def _forward_bf16(
         self, batch: Batch, images: list[np.ndarray], scalars: list[np.ndarray]
@@ -368,15 +392,15 @@ class DQNAgent:
         cur_image, cur_scal = obs_to_tensors({"image": batch.image, "scalars": batch.scalars}, True)
         b, n = cur_image.shape[0], image.shape[0]
         online, target = mp.q16, mp.target16_net
-        x_cur = dense_rows16(online, cur_scal, online.conv1_patches(cur_image, BF16))
+        x_cur = dense_rows(online, cur_scal, online.conv1_patches(cur_image, BF16))
         with torch.no_grad():
             patches = target.conv1_patches(image, BF16)  # the next states': both nets read them
-            x_t = dense_rows16(target, scal, patches)
+            x_t = dense_rows(target, scal, patches)
             if n < MIN_BF16_GEMM_ROWS:
                 x_t = torch.cat((x_t, x_t.new_zeros(MIN_BF16_GEMM_ROWS - n, x_t.shape[1])))
             q_target = target.q_from_dense1(target.dense1(x_t))[:n]
             if self.config.double:
-                rest = dense_rows16(online, scal, patches)
+                rest = dense_rows(online, scal, patches)
             elif b < MIN_BF16_GEMM_ROWS:
                 rest = x_cur.new_zeros(MIN_BF16_GEMM_ROWS - b, x_cur.shape[1])
             else:
@@ -463,6 +487,8 @@ class DQNAgent:
         loss, stats = self.compute_loss(batch)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
+        if not self.config.reference:
+            self._attach_dense1_grads()
         if self.config.grad_clip_norm is not None:
             nn.utils.clip_grad_norm_(
                 [p for p in self.q.parameters() if p.requires_grad], self.config.grad_clip_norm
@@ -495,6 +521,8 @@ class DQNAgent:
         """The gradient of the loss last backpropagated, per ``q`` parameter, fp32 (on the
         bf16 path the collected bf16 gradient plus DQfD's L2 term, as the update uses it)."""
         if self._bf16 is None:
+            if not self.config.reference:
+                self._attach_dense1_grads()
             return {name: p.grad for name, p in self.q.named_parameters() if p.grad is not None}
         self._bf16.collect_grads()
         l2 = 2.0 * self.config.lambda_l2 if self.config.dqfd else 0.0

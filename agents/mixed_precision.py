@@ -98,7 +98,7 @@ def _run_kernel(*args: torch.Tensor) -> None:
         adam_target_update(*args)
 
 
-class _Dense1(torch.autograd.Function):
+class Dense1Rows(torch.autograd.Function):
     """dense1 over gradient rows and gradient-free rows in one forward GEMM; the backward
     writes the weight's gradient (transposed, x^T g) and the bias' into the learner's slots
     and returns only the input's gradient."""
@@ -176,37 +176,38 @@ class _Conv2ReLURows(torch.autograd.Function):
 
 
 @functools.cache
-def fused_bf16_kernels() -> bool:
-    """Whether oneDNN's fused bf16 GEMM + ReLU and convolution + ReLU kernels run on this CPU:
-    tried once on tiny tensors. oneDNN builds them only where the CPU has bf16 conversions
-    (AVX512-BW or AVX-NE-CONVERT); an AMD EPYC with AVX2 alone has neither, and there
-    ``features16`` runs the unfused ``features_patches`` (the same result to the bit)."""
+def fused_kernels(dtype: torch.dtype = BF16) -> bool:
+    """Whether oneDNN's fused GEMM + ReLU and convolution + ReLU kernels run on this CPU in
+    ``dtype``: tried once on tiny tensors. oneDNN builds the bf16 ones only where the CPU has
+    bf16 conversions (AVX512-BW or AVX-NE-CONVERT); an AMD EPYC with AVX2 alone has neither,
+    and there ``dense_rows`` in bf16 runs the unfused ``features_patches`` (the same result to
+    the bit). The fp32 ones run wherever oneDNN does."""
     if not torch.backends.mkldnn.is_available():
         return False
-    a = torch.ones(2, 16, dtype=BF16)
-    x = torch.ones(1, 2, 5, 5, dtype=BF16).contiguous(memory_format=torch.channels_last)
+    a = torch.ones(2, 16, dtype=dtype)
+    x = torch.ones(1, 2, 5, 5, dtype=dtype).contiguous(memory_format=torch.channels_last)
     try:
-        torch.ops.mkldnn._linear_pointwise(a, torch.ones(3, 16, dtype=BF16),
-                                           torch.zeros(3, dtype=BF16), "relu", [None], "")
+        torch.ops.mkldnn._linear_pointwise(a, torch.ones(3, 16, dtype=dtype),
+                                           torch.zeros(3, dtype=dtype), "relu", [None], "")
         torch.ops.mkldnn._convolution_pointwise(
-            x, torch.ones(3, 2, 3, 3, dtype=BF16), None, [0, 0], [2, 2], [1, 1], 1, "relu",
+            x, torch.ones(3, 2, 3, 3, dtype=dtype), None, [0, 0], [2, 2], [1, 1], 1, "relu",
             [None], "")
     except RuntimeError:
         return False
     return True
 
 
-def dense_rows16(net: JNN, scalars: torch.Tensor,
-                 patches: tuple[torch.Tensor, tuple[int, int, int]]) -> torch.Tensor:
+def dense_rows(net: JNN, scalars: torch.Tensor,
+               patches: tuple[torch.Tensor, tuple[int, int, int]]) -> torch.Tensor:
     """dense1's input rows ``JNN.dense_input(net.features_patches(image), scalars)`` (the same
-    arithmetic to the bit) for a bf16 network, from the image's conv1 patches
-    (``conv1_patches(image, bf16)``: cut once, shared by networks reading the same images).
-    Where this CPU has them (``fused_bf16_kernels``) each convolution and its ReLU is one
-    oneDNN kernel and conv2's output goes straight into the rows: on the dev CPU this removed
-    the bias broadcast and the two ReLU passes (a tenth of the bf16 step), then a copy and a
-    concatenation per image set."""
+    arithmetic to the bit) in the network's dtype (bf16 on the shadow networks, fp32 on the
+    fp32 learner), from the image's conv1 patches (``conv1_patches(image, dtype)``: cut once,
+    shared by networks reading the same images). Where this CPU has them (``fused_kernels``)
+    each convolution and its ReLU is one oneDNN kernel and conv2's output goes straight into
+    the rows: on the dev CPU this removed the bias broadcast and the two ReLU passes (a tenth
+    of the bf16 step), then a copy and a concatenation per image set."""
     rows, (b, h1, w1) = patches
-    if not fused_bf16_kernels() or net.conv2.kernel_size != (3, 3) \
+    if not fused_kernels(rows.dtype) or net.conv2.kernel_size != (3, 3) \
             or net.conv2.stride != (2, 2):
         return JNN.dense_input(net.features_from_patches(rows, (b, h1, w1)), scalars)
     y = _Conv1ReLU.apply(rows, net.conv1_matrix(), net.conv1.bias)
@@ -305,7 +306,7 @@ class Bf16Learner:
     def dense1(self, x: torch.Tensor, rest: torch.Tensor | None) -> torch.Tensor:
         """dense1 of the online shadow over ``x`` (gradient rows) and ``rest`` (none)."""
         w, b = self._slot["dense1.weight"], self._slot["dense1.bias"]
-        return _Dense1.apply(x, rest, self.q16.dense1.weight, self.q16.dense1.bias,
+        return Dense1Rows.apply(x, rest, self.q16.dense1.weight, self.q16.dense1.bias,
                              w.view(self.grad16), b.view(self.grad16))
 
     # ------------------------------------------------------------------ update

@@ -16,7 +16,7 @@ import torch
 
 import agents.dqn as dqn_module
 from agents.dqn import DQNAgent, DQNConfig, bf16_supported, resolve_precision
-from agents.mixed_precision import fused_bf16_kernels
+from agents.mixed_precision import BF16, fused_kernels
 from agents.networks import JNN, NetworkConfig, count_parameters
 from agents.replay import Batch, ReplayConfig, make_replay
 from agents.testing import torch_threads
@@ -400,23 +400,27 @@ def test_fused_update_leaves_frozen_layers_and_eager_matches_compiled() -> None:
     torch.testing.assert_close(mp.target_weights, eager.target_weights, rtol=1e-6, atol=1e-9)
 
 
-@pytest.mark.skipif(not fused_bf16_kernels(),
-                    reason="oneDNN has no fused bf16 kernels on this CPU (no AVX512-BW / "
-                    "AVX-NE-CONVERT): features16 is features_patches itself")
-def test_fused_dense_rows_equal_the_patch_features_to_the_bit() -> None:
+@pytest.mark.parametrize("dtype", [
+    pytest.param(BF16, id="bf16", marks=pytest.mark.skipif(
+        not fused_kernels(BF16), reason="oneDNN has no fused bf16 kernels on this CPU (no "
+        "AVX512-BW / AVX-NE-CONVERT): dense_rows in bf16 is features_patches itself")),
+    pytest.param(torch.float32, id="fp32"),
+])
+def test_fused_dense_rows_equal_the_patch_features_to_the_bit(dtype: torch.dtype) -> None:
     """dense1's input rows from the fused kernels (conv2's output copied straight into the
     rows, the patches cut once) equal ``dense_input(features_patches)``, values and the conv
-    layers' gradients, on both conv layouts."""
-    from agents.mixed_precision import BF16, dense_rows16
+    layers' gradients, on both conv layouts, in bf16 (the shadow networks) and fp32."""
+    from agents.mixed_precision import dense_rows
 
+    assert fused_kernels(torch.float32) == torch.backends.mkldnn.is_available()
     torch.manual_seed(0)
     for shape, layout in (((1, 144, 256), "channels_first"), ((30, 100), "thesis_keras")):
-        net = JNN(shape, 3, 4, NetworkConfig(conv_layout=layout)).to(BF16)  # type: ignore[arg-type]
+        net = JNN(shape, 3, 4, NetworkConfig(conv_layout=layout)).to(dtype)  # type: ignore[arg-type]
         image = torch.randint(0, 256, (5, *shape), dtype=torch.uint8)
         scalars = torch.randn(5, 3)
         a = JNN.dense_input(net.features_patches(image), scalars)
-        b = dense_rows16(net, scalars, net.conv1_patches(image, BF16))
-        assert b.shape == (5, net.n_features + 3) and b.dtype == BF16
+        b = dense_rows(net, scalars, net.conv1_patches(image, dtype))
+        assert b.shape == (5, net.n_features + 3) and b.dtype == dtype
         assert torch.equal(a, b), layout
         weights = [net.conv1.weight, net.conv1.bias, net.conv2.weight, net.conv2.bias]
         ga = torch.autograd.grad(a.float().square().sum(), weights)
