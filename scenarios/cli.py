@@ -333,7 +333,7 @@ def _cmd_transfer_metrics(args: argparse.Namespace) -> int:
 
 
 def _cmd_sweep(args: argparse.Namespace) -> int:
-    from scenarios.sweep import SweepError, inline_sweep, load_sweep, run_sweep
+    from scenarios.sweep import SweepError, inline_sweep, load_sweep, plan_sweep, run_sweep
 
     inline = args.scenario is not None
     try:
@@ -351,6 +351,22 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     except SweepError as exc:
         print(exc, file=sys.stderr)
         return 2
+    if args.plan:
+        try:
+            plan = plan_sweep(sweep)
+        except SweepError as exc:
+            print(exc, file=sys.stderr)
+            return 2
+        if not args.json:
+            print(f"sweep {plan['sweep']}: {len(plan['runs'])} runs, {plan['steps']:,} steps, "
+                  f"{plan['steps_to_train']:,} to train, {plan['cpus_per_run']} CPUs a run")
+            for r in plan["runs"]:
+                state = (f"resumes at {r['steps_done']:,}" if r["status"] == "resumed"
+                         else r["status"])
+                print(f"  {r['name']}: {r['steps']:,} steps, {state}"
+                      + (f", from {r['from']}" if r["from"] else "") + f"  {r['dir']}")
+        emit_json(plan, print_it=args.json)
+        return 0
     quiet = args.json
     summary = run_sweep(sweep, args.address, args.num_cpus,
                         say=(lambda text: print(text, file=sys.stderr)) if quiet else print)
@@ -818,6 +834,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=int, default=20,
                    help="inline sweep: greedy test episodes per run (default 20)")
     p.add_argument("--cpus-per-run", type=int, default=1, help="inline sweep: CPUs per run")
+    p.add_argument("--plan", action="store_true",
+                   help="list the runs (order, steps, what is on disk) and start nothing")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON line")
     p.set_defaults(func=_cmd_sweep)
     p = sub.add_parser("report", help="figures and thesis tables of training runs / sweeps")

@@ -419,6 +419,26 @@ def _progress(spec: RunSpec) -> int:
         return 0
 
 
+def plan_sweep(sweep: Sweep) -> dict[str, Any]:
+    """What ``run_sweep`` would do, without starting Ray or a run: every run in the order it
+    can start (a transfer after its source), its training steps, what is on disk (new,
+    resumed at step N, finished) and its folder; the steps still to train in all. Raises
+    ``SweepError`` where a folder holds another run, as ``run_sweep`` would."""
+    runs = []
+    for spec in _in_dependency_order(sweep.runs):
+        status = _status_of(Path(spec.out_dir), _settings(spec))
+        total = int(run_config(spec).total_steps)
+        done = total if status == "finished" else _progress(spec) if status == "resumed" else 0
+        runs.append({"name": spec.name, "scenario": spec.scenario, "seed": spec.seed,
+                     "variant": spec.variant, "from": spec.source, "status": status,
+                     "steps": total, "steps_done": done, "dir": spec.out_dir,
+                     "evaluation": {"episodes": spec.eval_episodes,
+                                    "scenarios": list(spec.eval_scenarios)}})
+    return {"sweep": sweep.name, "out": str(sweep.out), "cpus_per_run": sweep.cpus_per_run,
+            "runs": runs, "steps": sum(r["steps"] for r in runs),
+            "steps_to_train": sum(r["steps"] - r["steps_done"] for r in runs)}
+
+
 # -- the sweep -------------------------------------------------------------------------------
 def run_sweep(sweep: Sweep, address: str | None = None, num_cpus: int | None = None,
               say: Callable[[str], None] = print, poll_s: float = 5.0) -> dict[str, Any]:

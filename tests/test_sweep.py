@@ -258,6 +258,44 @@ def test_a_preset_that_transfers_starts_from_its_sources_run(transfer_scenario: 
     assert (run_config(m2).transfer.weights, run_config(m2).transfer.replay) == (False, True)
 
 
+def test_plan_lists_the_runs_in_order_with_their_steps_and_what_is_on_disk(
+        transfer_scenario: str, short_scenario: str, tmp_path: Path,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    """``sweep --plan``: every run in the order it can start, its steps and its state on disk,
+    nothing started; after the source run trains, it shows finished and the steps to train
+    drop by its length."""
+    from scenarios.cli import main
+    from scenarios.sweep import plan_sweep
+
+    table = {**_sweep_table(transfer_scenario, tmp_path / "sw", [0]),
+             "scenarios": [transfer_scenario, short_scenario]}
+    sweep = build_sweep(table, "t.toml")
+    plan = plan_sweep(sweep)
+    assert [(r["name"], r["from"], r["status"], r["steps"], r["steps_done"])
+            for r in plan["runs"]] == [("short-ch5-s0", None, "new", 60, 0),
+                                       ("short-ch5-tl-s0", "short-ch5-s0", "new", 60, 0)]
+    assert plan["steps"] == plan["steps_to_train"] == 120
+    assert not (tmp_path / "sw").exists()  # nothing started, no folder made
+    source = next(r for r in sweep.runs if r.source is None)
+    execute_run(source)
+    plan = plan_sweep(sweep)
+    assert [r["status"] for r in plan["runs"]] == ["finished", "new"]
+    assert (plan["steps"], plan["steps_to_train"]) == (120, 60)
+    sweep_file = tmp_path / "t.toml"
+    sweep_file.write_text(
+        f'name = "t"\nout = "{tmp_path / "sw"}"\nscenarios = ["{transfer_scenario}", '
+        f'"{short_scenario}"]\nseeds = [0]\ncpus_per_run = 1\n[set]\n'
+        + "".join(f'"{k}" = {v}\n' for k, v in SETTINGS.items())
+        + "[evaluation]\nepisodes = 2\n")
+    assert main(["sweep", str(sweep_file), "--plan", "--json"]) == 0
+    printed = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert printed["runs"] == plan["runs"]
+    assert main(["sweep", str(sweep_file), "--plan"]) == 0
+    text = capsys.readouterr().out
+    assert "2 runs, 120 steps, 60 to train" in text
+    assert "short-ch5-tl-s0: 60 steps, new, from short-ch5-s0" in text
+
+
 def load_sweep_text(rel: str) -> dict:
     import tomllib
 
