@@ -424,7 +424,7 @@ def plan_sweep(sweep: Sweep) -> dict[str, Any]:
     can start (a transfer after its source), its training steps, what is on disk (new,
     resumed at step N, finished) and its folder; the steps still to train in all. Raises
     ``SweepError`` where a folder holds another run, as ``run_sweep`` would."""
-    runs = []
+    runs: list[dict[str, Any]] = []
     for spec in _in_dependency_order(sweep.runs):
         status = _status_of(Path(spec.out_dir), _settings(spec))
         total = int(run_config(spec).total_steps)
@@ -435,8 +435,8 @@ def plan_sweep(sweep: Sweep) -> dict[str, Any]:
                      "evaluation": {"episodes": spec.eval_episodes,
                                     "scenarios": list(spec.eval_scenarios)}})
     return {"sweep": sweep.name, "out": str(sweep.out), "cpus_per_run": sweep.cpus_per_run,
-            "runs": runs, "steps": sum(r["steps"] for r in runs),
-            "steps_to_train": sum(r["steps"] - r["steps_done"] for r in runs)}
+            "runs": runs, "steps": sum(int(r["steps"]) for r in runs),
+            "steps_to_train": sum(int(r["steps"]) - int(r["steps_done"]) for r in runs)}
 
 
 # -- the sweep -------------------------------------------------------------------------------
