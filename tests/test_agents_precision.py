@@ -176,7 +176,9 @@ def test_bf16_training_tracks_fp32_over_steps() -> None:
     DQNConfig(double=False),
     DQNConfig(n_step_td=True),
     DQNConfig(dqfd=True, grad_clip_norm=0.5),
-], ids=["ddqn", "dqn", "n_step", "dqfd_clipped"])
+    DQNConfig(frozen_layers=("conv1", "head")),
+    DQNConfig(frozen_layers=("dense1",)),
+], ids=["ddqn", "dqn", "n_step", "dqfd_clipped", "frozen_conv1_head", "frozen_dense1"])
 @pytest.mark.parametrize("shape,layout", [
     ((36, 64), "channels_first"), ((30, 102), "thesis_keras"), ((2, 31, 100), "channels_first"),
 ])
@@ -200,7 +202,9 @@ def test_default_fp32_step_is_the_reference_step(config: DQNConfig, shape: tuple
     loss_ref.backward()
     loss_fast.backward()
     grads_ref, grads_fast = ref.parameter_gradients(), fast.parameter_gradients()
-    assert set(grads_ref) == set(grads_fast) == {name for name, _ in ref.q.named_parameters()}
+    trainable = {name for name, p in ref.q.named_parameters() if p.requires_grad}
+    assert set(grads_ref) == set(grads_fast) == trainable
+    assert len(trainable) < 12 if config.frozen_layers else len(trainable) == 12
     for name, g in grads_ref.items():
         scale = g.abs().max().item()
         np.testing.assert_allclose(grads_fast[name].numpy(), g.numpy(), rtol=0,
