@@ -127,6 +127,19 @@ def config_to_dict(config: Any) -> dict[str, Any]:
     return out
 
 
+def _with_defaults(saved: Mapping[str, Any], defaults: Mapping[str, Any]) -> dict[str, Any]:
+    """``saved`` (a ``config_to_dict``) with every key it lacks taken from ``defaults``, nested
+    configs key by key: a run's config from before an option existed reads as the option's
+    default, which is how that run trained."""
+    out = dict(saved)
+    for key, value in defaults.items():
+        if key not in out:
+            out[key] = value
+        elif isinstance(value, Mapping) and isinstance(out[key], Mapping):
+            out[key] = _with_defaults(out[key], value)
+    return out
+
+
 def config_from_dict(cls: type[Any], data: Mapping[str, Any]) -> Any:
     """Rebuild a (nested) frozen config dataclass from ``config_to_dict`` output."""
     hints = typing.get_type_hints(cls)
@@ -411,6 +424,9 @@ def train(
         legacy_fp32 = "precision" not in saved.get("dqn", {})
         if legacy_fp32:  # a run from before dqn.precision learnt in fp32 and resumes so
             saved = {**saved, "dqn": {**saved["dqn"], "precision": requested["dqn"]["precision"]}}
+        # an option added since the run started is at its default there
+        saved = _with_defaults(saved, config_to_dict(dataclasses.replace(
+            TrainConfig(), total_steps=0, progress=False, tensorboard=False)))
         if saved != requested:
             raise ValueError(f"{out}: resuming with another config than the run was started with")
         config = dataclasses.replace(

@@ -308,10 +308,15 @@ def test_run_from_before_the_precision_option_resumes_in_fp32(tmp_path: Any) -> 
     payload = load_checkpoint(last)
     for key in ("requested", "config"):
         del payload[key]["dqn"]["precision"]
+        del payload[key]["dqn"]["reference"]  # nor the later dqn.reference: its default
     save_checkpoint(last, payload)
     resumed = train(GridChaseEnv, dataclasses.replace(cfg, dqn=DQNConfig(batch_size=8)), out)
     assert resumed.steps == 120
     assert resumed.agent.config.precision == "fp32"
+    assert resumed.agent.config.reference is False
+    with pytest.raises(ValueError, match="another config"):  # a changed option still refuses
+        train(GridChaseEnv, dataclasses.replace(
+            cfg, total_steps=140, dqn=DQNConfig(batch_size=8, reference=True)), out)
 
 
 # ------------------------------------------------------- the bf16 learner's buffers and update
