@@ -21,7 +21,17 @@ from agents.networks import JNN, NetworkConfig, count_parameters
 from agents.replay import Batch, ReplayConfig, make_replay
 from agents.testing import torch_threads
 
-needs_bf16 = pytest.mark.skipif(not bf16_supported(), reason="CPU without AVX512-BF16/AMX")
+
+@pytest.fixture
+def bf16(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The bf16 path on any CPU: native where it has AVX512-BF16 or AMX, emulated by torch
+    elsewhere (slower; every conversion rounds the same), so that its logic is tested on every
+    machine and not only on the ones with bf16 arithmetic."""
+    if not bf16_supported():
+        monkeypatch.setattr(dqn_module, "bf16_supported", lambda: True)
+
+
+needs_bf16 = pytest.mark.usefixtures("bf16")
 
 
 @pytest.fixture(autouse=True)
