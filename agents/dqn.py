@@ -169,12 +169,14 @@ class DQNConfig:
     fp32). Acting is fp32 on every path; checkpoints are the same on both."""
     reference: bool = False
     """Learn with the plain fp32 step: the JNN's modules as written (conv1 by oneDNN's
-    1-channel convolution, a forward per network), glibc's default heap. What ``bench
-    --learner`` measures the default against; needs ``precision`` 'fp32' or 'auto' (then
-    fp32). Otherwise the fp32 step runs conv1 as one GEMM over the images' 4x4 patches (its
-    output channels-last into conv2, whose backward oneDNN runs 2-3x faster so), cuts the next
-    states' patches once for the online and the target network, and keeps freed buffers in
-    the process (``reuse_heap``): the same function in fp32, other rounding."""
+    1-channel convolution, a forward per network, autograd's fresh gradient tensors), glibc's
+    default heap. What ``bench --learner`` measures the default against; needs ``precision``
+    'fp32' or 'auto' (then fp32). Otherwise the fp32 step runs the bf16 path's passes in fp32
+    (``_forward_fp32``): conv1 as one GEMM over the images' 4x4 patches, its output
+    channels-last into conv2 (whose backward oneDNN runs 2-3x faster so), each convolution with
+    its ReLU one kernel, the next states' patches cut once for both networks, the online dense1
+    one GEMM over the current and next-state rows with its weight gradient into a kept buffer,
+    and freed memory kept in the process (``reuse_heap``): the same function, other rounding."""
 
 
 def td_targets(
