@@ -199,12 +199,16 @@ def test_mavsdk_on_gps_sensors_injects_gps_failure_and_lands(tmp_path: Path) -> 
     assert abs(seen["yaw_after_ned_deg"] - 90.0) < 10.0
     assert seen["moved_m"][1] > 4.0
     # Refused while SYS_FAILURE_EN is 0: by MAVSDK itself (it read the parameter: DISABLED)
-    # or, when its read did not answer in time, by the vehicle (DENIED); a plugin with a
-    # stale "enabled" sends the command and gets the vehicle's DENIED.
+    # or, when its read did not answer in time, by the vehicle (DENIED). The plugin created
+    # while the parameter was 1 usually keeps "enabled", sends the command and gets the
+    # vehicle's DENIED; on a loaded machine its own read of the parameter can answer after
+    # the parameter went back to 0, and then MAVSDK refuses by itself (DISABLED; seen in 1 of
+    # 5 loaded runs). The vehicle's DENIED is also asserted without MAVSDK in between
+    # (tests/test_sensors.py).
     assert seen["sys_failure_en_before"] == 0 and seen["sys_failure_en_after"] == 1
     assert seen["inject_before_enable"] in ("DISABLED", "DENIED")
     assert seen["inject_gps_ok_enabled"] == "SUCCESS"
-    assert seen["inject_with_param_back_at_0"] == "DENIED"
+    assert seen["inject_with_param_back_at_0"] in ("DISABLED", "DENIED")
     assert seen["inject_after_enable"] == "SUCCESS"
     # The reaction, seen by MAVSDK: health's global position at once, LAND, landed, disarmed.
     assert seen["reaction_order"] == ["global_position_not_ok", "land"], seen
@@ -223,10 +227,13 @@ def test_mavsdk_on_gps_sensors_injects_gps_failure_and_lands(tmp_path: Path) -> 
     log = read_tlog(tlog)
     acks = [(m._timestamp, m.result) for m in log["COMMAND_ACK"]
             if m.command == mavlink.MAV_CMD_INJECT_FAILURE]
+    sent = [(key, ok) for key, ok in (("inject_before_enable", False),
+                                      ("inject_gps_ok_enabled", True),
+                                      ("inject_with_param_back_at_0", False),
+                                      ("inject_after_enable", True))
+            if seen[key] != "DISABLED"]  # what MAVSDK refused by itself never reached the vehicle
     assert [r for _, r in acks] == [mavlink.MAV_RESULT_ACCEPTED if ok else
-                                    mavlink.MAV_RESULT_DENIED for ok in
-                                    ([False] if seen["inject_before_enable"] == "DENIED"
-                                     else []) + [True, False, True]]
+                                    mavlink.MAV_RESULT_DENIED for _, ok in sent]
     t_fail = acks[-1][0]
     t_text = min(m._timestamp for m in log["STATUSTEXT"]
                  if m.text == "Failsafe: position estimate lost, descending")

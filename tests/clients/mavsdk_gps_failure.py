@@ -73,7 +73,9 @@ def main(port: int, out: dict[str, Any]) -> int:
     out["inject_before_enable"] = inject_gps(Failure(f.system))
     # The vehicle's own refusal: a plugin created while the parameter was 1 keeps that value
     # (it does not follow the later PARAM_SET here), so it sends MAV_CMD_INJECT_FAILURE with
-    # SYS_FAILURE_EN back at 0 and reports the vehicle's COMMAND_ACK (DENIED).
+    # SYS_FAILURE_EN back at 0 and reports the vehicle's COMMAND_ACK (DENIED); unless its own
+    # read of the parameter answered only after the parameter went back to 0 (a loaded
+    # machine): then it refuses by itself (DISABLED).
     param.set_param_int("SYS_FAILURE_EN", 1)
     stale = Failure(f.system)
     out["inject_gps_ok_enabled"] = inject_gps(stale, FailureType.OK)  # a no-op fault
