@@ -517,10 +517,10 @@ def _cmd_train(argv: list[str]) -> int:
 
 def _transfer_from(scenario: str) -> str | None:
     """The preset a scenario's ``[train]`` table transfers from (None: none, or not a preset)."""
-    from scenarios.presets import resolve
+    from scenarios.sweep import preset_transfer_from
 
     try:
-        return resolve(scenario).extra.get("train", {}).get("transfer_from")
+        return preset_transfer_from(scenario)
     except (FileNotFoundError, KeyError, ValueError):
         return None  # main_train names the unknown scenario
 

@@ -265,6 +265,15 @@ def build_sweep(data: Mapping[str, Any], src: str, base_dir: Path | None = None)
                  max_retries=retries)
 
 
+def preset_transfer_from(scenario: str) -> str | None:
+    """The preset a scenario's ``[train]`` table transfers from (its ``transfer_from``), or
+    None; the scenario's resolve errors pass through."""
+    from scenarios.presets import resolve
+
+    source = resolve(scenario).extra.get("train", {}).get("transfer_from")
+    return str(source) if source else None
+
+
 def _transfer_sources(scenarios: list[str], src: str) -> dict[str, str]:
     """For each listed scenario whose preset names a ``transfer_from``, the listed scenario it
     transfers from; SweepError where that preset is not listed, or the chain loops."""
@@ -273,7 +282,7 @@ def _transfer_sources(scenarios: list[str], src: str) -> dict[str, str]:
     listed = {resolve(sc).name: sc for sc in scenarios}
     out: dict[str, str] = {}
     for sc in scenarios:
-        source = resolve(sc).extra.get("train", {}).get("transfer_from")
+        source = preset_transfer_from(sc)
         if not source:
             continue
         if source not in listed:
