@@ -367,7 +367,7 @@ class DQNAgent:
     def _attach_dense1_grads(self) -> None:
         """After a backward pass of the fused fp32 step: dense1's gradient, which the step
         wrote into its buffer, becomes the parameters' ``.grad`` (added to what autograd left
-        there: DQfD's L2 term)."""
+        there: DQfD's L2 term). Nothing on the reference step, which never makes the buffer."""
         if self._dense1_grad is None or not self.q.dense1.weight.requires_grad:
             return
         for p, g in zip((self.q.dense1.weight, self.q.dense1.bias), self._dense1_grad,
@@ -489,8 +489,7 @@ class DQNAgent:
         loss, stats = self.compute_loss(batch)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
-        if not self.config.reference:
-            self._attach_dense1_grads()
+        self._attach_dense1_grads()
         if self.config.grad_clip_norm is not None:
             nn.utils.clip_grad_norm_(
                 [p for p in self.q.parameters() if p.requires_grad], self.config.grad_clip_norm
@@ -523,8 +522,7 @@ class DQNAgent:
         """The gradient of the loss last backpropagated, per ``q`` parameter, fp32 (on the
         bf16 path the collected bf16 gradient plus DQfD's L2 term, as the update uses it)."""
         if self._bf16 is None:
-            if not self.config.reference:
-                self._attach_dense1_grads()
+            self._attach_dense1_grads()
             return {name: p.grad for name, p in self.q.named_parameters() if p.grad is not None}
         self._bf16.collect_grads()
         l2 = 2.0 * self.config.lambda_l2 if self.config.dqfd else 0.0
