@@ -172,7 +172,7 @@ class DQNConfig:
     1-channel convolution, a forward per network, autograd's fresh gradient tensors), glibc's
     default heap. What ``bench --learner`` measures the default against; needs ``precision``
     'fp32' or 'auto' (then fp32). Otherwise the fp32 step runs the bf16 path's passes in fp32
-    (``_forward_fp32``): conv1 as one GEMM over the images' 4x4 patches, its output
+    (``_forward_fused``): conv1 as one GEMM over the images' 4x4 patches, its output
     channels-last into conv2 (whose backward oneDNN runs 2-3x faster so), each convolution with
     its ReLU one kernel, the next states' patches cut once for both networks, the online dense1
     one GEMM over the current and next-state rows with its weight gradient into a kept buffer,
@@ -334,35 +334,53 @@ class DQNAgent:
             q_online = self.q(image, scal) if self.config.double else q_target
         return q_online, q_target
 
-    def _forward_fp32(
+    def _forward_fused(
         self, batch: Batch, images: list[np.ndarray], scalars: list[np.ndarray]
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Q(s, .) (with grad), online and target Q of the next states, fp32, in the bf16
-        path's passes: conv1 as a GEMM over the images' patches, each convolution with its
-        ReLU one oneDNN kernel (``dense_rows``), the next states' patches cut once for both
-        networks, the online net's dense1 one GEMM over the current and next-state rows with
-        its weight's gradient from the current rows only, written into a buffer kept from step
-        to step (``_attach_dense1_grads`` hands it to Adam)."""
+        """Q(s, .) (with grad), online and target Q of the next states, returned fp32, in the
+        fused step's passes: on the bf16 shadow networks (agents/mixed_precision.py) on the
+        bf16 path, on ``q`` and ``target`` themselves on the fp32 one.
+
+        conv1 is one GEMM over the images' patches and each convolution with its ReLU one
+        oneDNN kernel (``dense_rows``); the next states' patches are cut once for both
+        networks; the online net's dense1 is one GEMM over the current and next-state rows,
+        its weight's gradient from the current rows only, written into a sink kept from step
+        to step (the bf16 flat gradient, or the fp32 buffer ``_attach_dense1_grads`` hands to
+        Adam). In bf16 the GEMMs are padded to ``MIN_BF16_GEMM_ROWS``.
+        """
         image = torch.as_tensor(np.concatenate(images) if len(images) > 1 else images[0])
         scal = torch.as_tensor(np.concatenate(scalars) if len(scalars) > 1 else scalars[0])
-        f32 = torch.float32
-        q, tgt = self.q, self.target
         cur_image, cur_scal = obs_to_tensors({"image": batch.image, "scalars": batch.scalars}, True)
-        x_cur = dense_rows(q, cur_scal, q.conv1_patches(cur_image, f32))
+        b, n = cur_image.shape[0], image.shape[0]
+        mp = self._bf16
+        if mp is not None:
+            online, target, dtype, pad = mp.q16, mp.target16_net, BF16, MIN_BF16_GEMM_ROWS
+            sinks = mp.dense1_grad_sinks()
+        else:
+            online, target, dtype, pad = self.q, self.target, torch.float32, 0
+            if self._dense1_grad is None:
+                self._dense1_grad = (torch.empty_like(self.q.dense1.weight),
+                                     torch.empty_like(self.q.dense1.bias))
+            sinks = self._dense1_grad
+        x_cur = dense_rows(online, cur_scal, online.conv1_patches(cur_image, dtype))
         with torch.no_grad():
-            patches = tgt.conv1_patches(image, f32)
-            q_target = tgt.q_from_dense1(tgt.dense1(dense_rows(tgt, scal, patches)))
-            rest = dense_rows(q, scal, patches) if self.config.double else None
-        if self._dense1_grad is None:
-            self._dense1_grad = (torch.empty_like(q.dense1.weight),
-                                 torch.empty_like(q.dense1.bias))
-        rows = q.q_from_dense1(Dense1Rows.apply(x_cur, rest, q.dense1.weight, q.dense1.bias,
-                                                *self._dense1_grad))
-        b = x_cur.shape[0]
+            patches = target.conv1_patches(image, dtype)  # the next states': both nets read them
+            x_t = dense_rows(target, scal, patches)
+            if n < pad:
+                x_t = torch.cat((x_t, x_t.new_zeros(pad - n, x_t.shape[1])))
+            q_target = target.q_from_dense1(target.dense1(x_t))[:n]
+            if self.config.double:
+                rest = dense_rows(online, scal, patches)
+            elif b < pad:
+                rest = x_cur.new_zeros(pad - b, x_cur.shape[1])
+            else:
+                rest = None
+        rows = online.q_from_dense1(Dense1Rows.apply(
+            x_cur, rest, online.dense1.weight, online.dense1.bias, *sinks))
         q_cur = rows[:b]
-        q_online = rows[b:].detach() if self.config.double else q_target
+        q_online = rows[b: b + n].detach() if self.config.double else q_target
         self.last_q_dtype = q_cur.dtype
-        return q_cur, q_online, q_target
+        return q_cur.float(), q_online.float(), q_target.float()
 
     def _attach_dense1_grads(self) -> None:
         """After a backward pass of the fused fp32 step: dense1's gradient, which the step
@@ -376,42 +394,6 @@ class DQNAgent:
                 p.grad = g
             elif p.grad is not g:
                 p.grad.add_(g)
-
-    def _forward_bf16(
-        self, batch: Batch, images: list[np.ndarray], scalars: list[np.ndarray]
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Q(s, .) (with grad), online and target Q of the next states, on the bf16 shadow
-        networks (agents/mixed_precision.py).
-
-        The same quantities as the fp32 path, in fewer passes: the online net's dense1 takes
-        the current and next-state rows in one GEMM, the gradient from the current rows only;
-        the GEMMs are padded to ``MIN_BF16_GEMM_ROWS``. Returned fp32.
-        """
-        mp = self._bf16
-        assert mp is not None
-        image = torch.as_tensor(np.concatenate(images) if len(images) > 1 else images[0])
-        scal = torch.as_tensor(np.concatenate(scalars) if len(scalars) > 1 else scalars[0])
-        cur_image, cur_scal = obs_to_tensors({"image": batch.image, "scalars": batch.scalars}, True)
-        b, n = cur_image.shape[0], image.shape[0]
-        online, target = mp.q16, mp.target16_net
-        x_cur = dense_rows(online, cur_scal, online.conv1_patches(cur_image, BF16))
-        with torch.no_grad():
-            patches = target.conv1_patches(image, BF16)  # the next states': both nets read them
-            x_t = dense_rows(target, scal, patches)
-            if n < MIN_BF16_GEMM_ROWS:
-                x_t = torch.cat((x_t, x_t.new_zeros(MIN_BF16_GEMM_ROWS - n, x_t.shape[1])))
-            q_target = target.q_from_dense1(target.dense1(x_t))[:n]
-            if self.config.double:
-                rest = dense_rows(online, scal, patches)
-            elif b < MIN_BF16_GEMM_ROWS:
-                rest = x_cur.new_zeros(MIN_BF16_GEMM_ROWS - b, x_cur.shape[1])
-            else:
-                rest = None
-        rows = online.q_from_dense1(mp.dense1(x_cur, rest))
-        q_cur = rows[:b]
-        q_online = rows[b: b + n].detach() if self.config.double else q_target
-        self.last_q_dtype = q_cur.dtype
-        return q_cur.float(), q_online.float(), q_target.float()
 
     def compute_loss(self, batch: Batch) -> tuple[torch.Tensor, TrainStats]:
         """Loss of a batch and its statistics (no optimizer step)."""
@@ -428,10 +410,8 @@ class DQNAgent:
         if use_n:
             images.append(batch.next_image_n)
             scalars.append(batch.next_scalars_n)
-        if self.precision == "bf16":
-            q_all, q_online_next, q_target_next = self._forward_bf16(batch, images, scalars)
-        elif not cfg.reference:
-            q_all, q_online_next, q_target_next = self._forward_fp32(batch, images, scalars)
+        if not cfg.reference:
+            q_all, q_online_next, q_target_next = self._forward_fused(batch, images, scalars)
         else:
             q_online_next, q_target_next = self._bootstrap_q(images, scalars)
             q_all = self.q(*obs_to_tensors({"image": batch.image, "scalars": batch.scalars}, True))

@@ -303,11 +303,11 @@ class Bf16Learner:
         self.target16.copy_(self.target_weights)
 
     # ------------------------------------------------------------ forward pass
-    def dense1(self, x: torch.Tensor, rest: torch.Tensor | None) -> torch.Tensor:
-        """dense1 of the online shadow over ``x`` (gradient rows) and ``rest`` (none)."""
+    def dense1_grad_sinks(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """dense1's weight and bias slots of the flat gradient, where ``Dense1Rows`` on the
+        online shadow writes their gradient."""
         w, b = self._slot["dense1.weight"], self._slot["dense1.bias"]
-        return Dense1Rows.apply(x, rest, self.q16.dense1.weight, self.q16.dense1.bias,
-                             w.view(self.grad16), b.view(self.grad16))
+        return w.view(self.grad16), b.view(self.grad16)
 
     # ------------------------------------------------------------------ update
     def zero_grad(self) -> None:
