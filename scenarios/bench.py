@@ -289,24 +289,15 @@ def _learner_worker(conn: Any, precision: str, image_shape: tuple[int, ...], n_s
         conn.send((time.process_time() - c, time.perf_counter() - w))
 
 
-def bench_learner(steps: int = 10, rounds: int = 5, image_shape: tuple[int, ...] = (1, 144, 256),
-                  n_scalars: int = 4, n_actions: int = 5, rows: int = 1000, seed: int = 0
-                  ) -> dict[str, Any]:
-    """Gradient steps per second of the fp32 reference (``DQNConfig.reference``: the plain
-    autograd step) and the default learner (``precision`` 'auto'), Model-1 network and batch
-    by default, measured in one run: ``rounds`` rounds of ``steps`` ``learn`` calls (sample,
-    forward, backward, Adam, target update, priorities), the two paths alternating; per path
-    the median round. Each path runs in its own fresh process (as ``counterdrone train``
-    does), so process-wide state one path sets (the default path's allocator settings, oneDNN
-    caches) does not reach the other; they never run at the same time. The rate is per second
-    of the worker's CPU time (the machines are shared; the learner runs
-    ``TrainConfig.torch_threads`` torch threads, as training does);
-    ``wall_gradient_steps_per_s`` is the same from the wall clock."""
+def _learner_pair(steps: int, rounds: int, image_shape: tuple[int, ...], n_scalars: int,
+                  n_actions: int, rows: int, seed: int, threads: int
+                  ) -> tuple[dict[str, tuple[str, int, int]], dict[str, list[float]],
+                             dict[str, list[float]]]:
+    """One fresh reference process and one fresh default process, ``rounds`` rounds of
+    ``steps`` ``learn`` calls each, alternating: their (precision, parameters, batch) and the
+    CPU and wall seconds of each round, per path."""
     import multiprocessing
 
-    from agents.train import TrainConfig
-
-    threads = max(1, TrainConfig().torch_threads)
     ctx = multiprocessing.get_context("spawn")
     workers: dict[str, tuple[Any, Any]] = {}
     cpu: dict[str, list[float]] = {"reference": [], "default": []}
@@ -335,22 +326,59 @@ def bench_learner(steps: int = 10, rounds: int = 5, image_shape: tuple[int, ...]
             proc.join(timeout=30)
             if proc.is_alive():
                 proc.terminate()
+    return info, cpu, wall
+
+
+def bench_learner(steps: int = 10, rounds: int = 5, image_shape: tuple[int, ...] = (1, 144, 256),
+                  n_scalars: int = 4, n_actions: int = 5, rows: int = 1000, seed: int = 0,
+                  processes: int = 1) -> dict[str, Any]:
+    """Gradient steps per second of the fp32 reference (``DQNConfig.reference``: the plain
+    autograd step) and the default learner (``precision`` 'auto'), Model-1 network and batch
+    by default, measured in one run: ``rounds`` rounds of ``steps`` ``learn`` calls (sample,
+    forward, backward, Adam, target update, priorities), the two paths alternating.
+
+    Each path runs in its own fresh process (as ``counterdrone train`` does), so process-wide
+    state one path sets (the default path's allocator settings, oneDNN caches) does not reach
+    the other; they never run at the same time. ``processes`` such pairs run one after the
+    other: on the shared dev VMs the same step took 45-65 ms from one fresh process to the
+    next (each steady within itself), so one pair's ratio carries that luck. Per path the
+    rate is the median over the pairs of each pair's median round (``per_process`` lists
+    them). The rate is per second of the worker's CPU time (the machines are shared; the
+    learner runs ``TrainConfig.torch_threads`` torch threads, as training does);
+    ``wall_gradient_steps_per_s`` is the same from the wall clock."""
+    from agents.train import TrainConfig
+
+    if processes < 1 or steps < 1 or rounds < 1:
+        raise ValueError("bench_learner needs at least one process pair, round and step")
+    threads = max(1, TrainConfig().torch_threads)
+    info: dict[str, tuple[str, int, int]] = {}
+    rates: dict[str, list[float]] = {"reference": [], "default": []}
+    wall_rates: dict[str, list[float]] = {"reference": [], "default": []}
+    for _ in range(processes):
+        info, cpu, wall = _learner_pair(steps, rounds, image_shape, n_scalars, n_actions, rows,
+                                        seed, threads)
+        for name in rates:
+            rates[name].append(steps / float(np.median(cpu[name])))
+            wall_rates[name].append(steps / float(np.median(wall[name])))
     out: dict[str, Any] = {
         "network": {"image_shape": list(image_shape), "n_scalars": n_scalars,
                     "n_actions": n_actions, "parameters": info["reference"][1],
                     "batch_size": info["reference"][2]},
-        "steps_per_round": steps, "rounds": rounds, "torch_threads": threads,
-        "clock": "process CPU time",
+        "steps_per_round": steps, "rounds": rounds, "processes": processes,
+        "torch_threads": threads, "clock": "process CPU time",
     }
-    for name in workers:
+    for name in rates:
         out[name] = {
             "precision": info[name][0],
             "step": "reference" if name == "reference" else "fused",
-            "gradient_steps_per_s": steps / float(np.median(cpu[name])),
-            "wall_gradient_steps_per_s": steps / float(np.median(wall[name])),
+            "gradient_steps_per_s": float(np.median(rates[name])),
+            "wall_gradient_steps_per_s": float(np.median(wall_rates[name])),
+            "per_process": rates[name],
         }
     out["default"]["requested"] = "auto"
     out["ratio"] = out["default"]["gradient_steps_per_s"] / out["reference"]["gradient_steps_per_s"]
     out["wall_ratio"] = (out["default"]["wall_gradient_steps_per_s"]
                          / out["reference"]["wall_gradient_steps_per_s"])
+    out["per_process_ratio"] = [d / r for d, r in zip(rates["default"], rates["reference"],
+                                                      strict=True)]
     return {"learner": out}

@@ -285,7 +285,12 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         emit_json(result, print_it=args.json)
         return 0
     if args.learner:
-        result = bench_learner(steps=args.learner_steps, rounds=args.rounds)
+        if min(args.learner_steps, args.rounds, args.learner_processes) < 1:
+            print("counterdrone bench: --learner-steps, --rounds and --learner-processes must "
+                  "be at least 1", file=sys.stderr)
+            return 2
+        result = bench_learner(steps=args.learner_steps, rounds=args.rounds,
+                               processes=args.learner_processes)
         if not args.json:
             r = result["learner"]
             print(f"learner, Model-1 JNN ({r['network']['parameters']:,} parameters, batch "
@@ -293,7 +298,8 @@ def _cmd_bench(args: argparse.Namespace) -> int:
                   f"reference fp32 {r['reference']['gradient_steps_per_s']:.2f} gradient "
                   f"steps/s, default {r['default']['precision']} "
                   f"{r['default']['gradient_steps_per_s']:.2f}; ratio {r['ratio']:.2f} "
-                  f"(CPU time; wall clock {r['wall_ratio']:.2f})")
+                  f"(CPU time; wall clock {r['wall_ratio']:.2f}); per process pair "
+                  + ", ".join(f"{x:.2f}" for x in r["per_process_ratio"]))
         emit_json(result, print_it=args.json)
         return 0
     result = bench(args.steps, args.vector_steps, args.env)
@@ -779,6 +785,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="gradient steps per round and path (--learner)")
     p.add_argument("--rounds", type=int, default=5,
                    help="rounds, the two paths alternating (--learner)")
+    p.add_argument("--learner-processes", type=int, default=3,
+                   help="fresh reference + default process pairs, one after the other; the "
+                   "rates are the median over the pairs (--learner)")
     p.add_argument("--station", action="store_true",
                    help="benchmark the pilot station instead: stick-to-endpoint and "
                    "frame-to-page latency with a real Chromium (median, p95)")

@@ -286,9 +286,16 @@ def test_bench_learner_json_shape(monkeypatch: pytest.MonkeyPatch,
 
     tiny = functools.partial(bench.bench_learner, image_shape=(20, 20), rows=40)
     monkeypatch.setattr(bench, "bench_learner", tiny)
-    assert main(["bench", "--learner", "--json", "--learner-steps", "2", "--rounds", "2"]) == 0
+    assert main(["bench", "--learner", "--json", "--learner-steps", "2", "--rounds", "2",
+                 "--learner-processes", "2"]) == 0
     result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     learner = result["learner"]
+    assert learner["processes"] == 2
+    for path in ("reference", "default"):  # the median of the two pairs' rates
+        assert len(learner[path]["per_process"]) == 2
+        assert learner[path]["gradient_steps_per_s"] == pytest.approx(
+            sum(learner[path]["per_process"]) / 2)
+    assert len(learner["per_process_ratio"]) == 2
     assert set(learner) >= {"reference", "default", "ratio", "network"}
     assert learner["reference"]["precision"] == "fp32"
     assert (learner["reference"]["step"], learner["default"]["step"]) == ("reference", "fused")
@@ -298,6 +305,8 @@ def test_bench_learner_json_shape(monkeypatch: pytest.MonkeyPatch,
     assert learner["ratio"] == pytest.approx(learner["default"]["gradient_steps_per_s"]
                                              / learner["reference"]["gradient_steps_per_s"])
     assert learner["network"]["image_shape"] == [20, 20]
+    assert main(["bench", "--learner", "--learner-processes", "0"]) == 2
+    assert "--learner-processes must be at least 1" in capsys.readouterr().err
     assert learner["network"]["batch_size"] == 32
 
 
