@@ -107,7 +107,12 @@ class TrainConfig:
     ``pip install 'counterdrone[tensorboard]'``): per episode return, steps, success over the
     last 100 and epsilon; per evaluation success, mean return and steps; the loss terms."""
     torch_threads: int = 1
-    """torch CPU threads (ours: 1; on the 2-core dev machine 2 threads made a step 8x slower)."""
+    """torch CPU threads (ours: 1; 0: torch's default, one per core). On the idle 2-core dev
+    machine 2 threads ran a Model-1 bf16 gradient step in 39 ms of wall time against 52 ms
+    with one (600 training steps: 28.0 s against 33.6 s), and the 48,540-step Model-1 run
+    took 46.9 min (64.7 min with one thread, beside a test loop and a sweep). Beside other
+    work (a test suite, a second run) OpenMP's threads wait on each other and a step ran up
+    to 8x slower: 2 only on an otherwise idle machine."""
     network: NetworkConfig = field(default_factory=NetworkConfig)
     """JNN shape."""
     dqn: DQNConfig = field(default_factory=DQNConfig)
