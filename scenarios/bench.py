@@ -329,9 +329,13 @@ def _learner_pair(steps: int, rounds: int, image_shape: tuple[int, ...], n_scala
     return info, cpu, wall
 
 
+LEARNER_PROCESSES = 3
+"""Fresh process pairs ``bench_learner`` runs by default (``bench --learner-processes``)."""
+
+
 def bench_learner(steps: int = 10, rounds: int = 5, image_shape: tuple[int, ...] = (1, 144, 256),
                   n_scalars: int = 4, n_actions: int = 5, rows: int = 1000, seed: int = 0,
-                  processes: int = 1) -> dict[str, Any]:
+                  processes: int = LEARNER_PROCESSES) -> dict[str, Any]:
     """Gradient steps per second of the fp32 reference (``DQNConfig.reference``: the plain
     autograd step) and the default learner (``precision`` 'auto'), Model-1 network and batch
     by default, measured in one run: ``rounds`` rounds of ``steps`` ``learn`` calls (sample,

@@ -785,6 +785,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="gradient steps per round and path (--learner)")
     p.add_argument("--rounds", type=int, default=5,
                    help="rounds, the two paths alternating (--learner)")
+    # bench.LEARNER_PROCESSES, not imported: the parser loads no numpy
     p.add_argument("--learner-processes", type=int, default=3,
                    help="fresh reference + default process pairs, one after the other; the "
                    "rates are the median over the pairs (--learner)")
